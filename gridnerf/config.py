@@ -1,0 +1,75 @@
+"""Typed configuration: one dataclass a section. TOML presets in configs/ fill these."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+
+@dataclass
+class SceneConfig:
+    source: str = "spheres"          # a built-in scene name or a dataset folder
+    background: str = "white"        # white | black
+    downscale: int = 1               # integer area-filter factor for photographs
+    resolution: int = 64             # image size of built-in scenes
+    n_train: int = 48                # views of built-in scenes
+    n_test: int = 8
+    max_images: int = 0              # 0 = all; otherwise evenly spaced per split (quick runs)
+
+
+@dataclass
+class FieldConfig:
+    resolution: int = 128            # final grid resolution (per axis)
+    initial_resolution: int = 0      # 0 = start at `resolution`; else coarse-to-fine from here
+    upsample_steps: list[int] = dataclasses.field(default_factory=list)  # steps at which the grid grows
+    feat_dim: int = 16
+    hidden: int = 64
+    geo_feat_dim: int = 15
+    sh_degree: int = 3
+    density_shift: float = -4.0
+    init_scale: float = 0.1
+
+
+@dataclass
+class RenderConfig:
+    step_divisions: int = 1024       # marching step = sqrt(3) * box / step_divisions
+    train_step_divisions: int = 0    # 0 = same as step_divisions; coarser steps train faster
+    early_stop_eps: float = 1e-4     # stop a ray once transmittance falls below this
+    chunk: int = 1 << 15             # rays per chunk at evaluation
+
+
+@dataclass
+class OccupancyConfig:
+    enabled: bool = True
+    resolution: int = 128
+    levels: int = 4
+    update_every: int = 16
+    warmup_steps: int = 256
+    decay: float = 0.95
+    threshold: float = 0.01          # on sigma * step (opacity-like), capped by the mean
+    tighten_box: bool = False
+    max_samples: int = 1 << 18       # device-side sample budget per training batch
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 2000
+    max_seconds: float = 0.0         # 0 = no wall-clock limit
+    batch_rays: int = 4096
+    lr_grid: float = 0.05
+    lr_mlp: float = 2e-3
+    lr_decay: float = 0.1            # final lr as a fraction of the initial one (exponential)
+    tv_weight: float = 0.0
+    seed: int = 0
+    device: str = "auto"             # auto | cpu | cuda
+    eval_every: int = 0              # 0 = only at the end
+    log_every: int = 50
+    checkpoint_every: int = 0        # 0 = only at the end
+
+
+@dataclass
+class Config:
+    scene: SceneConfig = dataclasses.field(default_factory=SceneConfig)
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
+    occupancy: OccupancyConfig = dataclasses.field(default_factory=OccupancyConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)

@@ -1,0 +1,47 @@
+"""Ray generation from pinhole cameras and ray / box intersection (torch, any dtype, no host sync)."""
+from __future__ import annotations
+
+import torch
+
+
+def pixel_rays(c2w: torch.Tensor, intrinsics: torch.Tensor, u: torch.Tensor, v: torch.Tensor):
+    """Rays through pixel positions.
+
+    c2w: [N, 4, 4] OpenGL camera-to-world; intrinsics: [N, 4] (fx, fy, cx, cy);
+    u, v: [N] pixel coordinates (column, row), pixel centres at +0.5.
+    Returns origins [N, 3] and unit directions [N, 3].
+    """
+    fx, fy, cx, cy = intrinsics.unbind(-1)
+    d_cam = torch.stack([(u - cx) / fx, -(v - cy) / fy, -torch.ones_like(u)], -1)
+    d = torch.einsum("nij,nj->ni", c2w[:, :3, :3], d_cam)
+    d = d / torch.linalg.norm(d, dim=-1, keepdim=True)
+    return c2w[:, :3, 3].expand_as(d).contiguous(), d
+
+
+def camera_rays(c2w: torch.Tensor, intrinsics: torch.Tensor, width: int, height: int):
+    """All rays of one camera: c2w [4, 4], intrinsics [4] -> origins, dirs [H*W, 3] in row-major order."""
+    dev, dt = c2w.device, c2w.dtype
+    v, u = torch.meshgrid(torch.arange(height, device=dev, dtype=dt) + 0.5,
+                          torch.arange(width, device=dev, dtype=dt) + 0.5, indexing="ij")
+    n = height * width
+    return pixel_rays(c2w[None].expand(n, 4, 4), intrinsics[None].expand(n, 4), u.reshape(-1), v.reshape(-1))
+
+
+def ray_aabb_intersect(origins: torch.Tensor, dirs: torch.Tensor, aabb: torch.Tensor):
+    """Slab test. origins, dirs [R, 3]; aabb [2, 3] -> near, far [R] with near >= 0.
+
+    A ray that misses the box gets near == far (an empty interval), so callers need no mask.
+    Zero direction components are handled (the slab is then all-or-nothing).
+    """
+    tiny = torch.finfo(dirs.dtype).tiny
+    safe = torch.where(dirs.abs() < tiny, torch.full_like(dirs, tiny), dirs)
+    safe = torch.where((dirs.abs() < tiny) & (dirs < 0), -safe, safe)
+    inv = 1.0 / safe
+    t0 = (aabb[0].to(origins) - origins) * inv
+    t1 = (aabb[1].to(origins) - origins) * inv
+    tmin = torch.minimum(t0, t1)
+    tmax = torch.maximum(t0, t1)
+    near = torch.clamp(tmin.amax(-1), min=0.0)
+    far = tmax.amin(-1)
+    far = torch.maximum(far, near)
+    return near, far

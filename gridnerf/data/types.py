@@ -1,0 +1,48 @@
+"""Plain containers shared by every loader: cameras, image splits and a scene."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class Cameras:
+    """A set of pinhole cameras of one image size.
+
+    c2w: [N, 4, 4] float32 camera-to-world, OpenGL convention (camera looks down -Z, +Y up).
+    intrinsics: [N, 4] float32 (fx, fy, cx, cy) in pixels.
+    """
+
+    c2w: torch.Tensor
+    intrinsics: torch.Tensor
+    width: int
+    height: int
+
+    def __len__(self) -> int:
+        return self.c2w.shape[0]
+
+
+@dataclass
+class Split:
+    """Images of one split with their cameras; images [N, H, W, 3] float32 in [0, 1], already
+    composited over the scene background."""
+
+    images: torch.Tensor
+    cameras: Cameras
+    names: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+
+@dataclass
+class SceneData:
+    """A scene ready for training: splits, the bounding box [2, 3] (min, max) and background [3]."""
+
+    name: str
+    train: Split
+    test: Split
+    aabb: torch.Tensor
+    background: torch.Tensor
+    val: Split | None = None

@@ -1,0 +1,88 @@
+"""The radiance field: a dense latent voxel grid (Warp trilinear lookups) decoded by a tiny MLP."""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from . import ops
+from .encoding import sh_dim, sh_encode
+
+
+def _as_res(resolution) -> tuple[int, int, int]:
+    if isinstance(resolution, int):
+        return (resolution,) * 3
+    res = tuple(int(r) for r in resolution)
+    if len(res) != 3:
+        raise ValueError(f"resolution needs 3 entries, got {resolution}")
+    return res
+
+
+class VoxelField(nn.Module):
+    """Latent grid [X, Y, Z, F] over `aabb`, decoded into density (softplus with a shift, stable for
+    any input) and view-dependent colour (MLP on geometry features + spherical harmonics of d).
+
+    query(x [N,3], d [N,3]) -> (sigma [N], rgb [N,3]); density(x) -> sigma [N].
+    """
+
+    def __init__(self, aabb: torch.Tensor, resolution=128, feat_dim: int = 16, hidden: int = 64,
+                 geo_feat_dim: int = 15, sh_degree: int = 3, density_shift: float = -4.0,
+                 init_scale: float = 0.1):
+        super().__init__()
+        self.register_buffer("aabb", aabb.detach().clone().float())
+        self.sh_degree = sh_degree
+        self.density_shift = density_shift
+        res = _as_res(resolution)
+        self.grid = nn.Parameter(torch.empty(*res, feat_dim).uniform_(-init_scale, init_scale))
+        self.density_net = nn.Sequential(nn.Linear(feat_dim, hidden), nn.ReLU(inplace=True),
+                                         nn.Linear(hidden, 1 + geo_feat_dim))
+        self.color_net = nn.Sequential(nn.Linear(geo_feat_dim + sh_dim(sh_degree), hidden), nn.ReLU(inplace=True),
+                                       nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3))
+
+    @property
+    def resolution(self) -> tuple[int, int, int]:
+        return tuple(self.grid.shape[:3])
+
+    def to_voxel(self, x: torch.Tensor) -> torch.Tensor:
+        """World points [N, 3] -> voxel coordinates [N, 3] (0 .. res-1 across the box)."""
+        lo, hi = self.aabb[0].to(x), self.aabb[1].to(x)
+        scale = torch.tensor(self.resolution, dtype=x.dtype, device=x.device) - 1
+        return (x - lo) / (hi - lo) * scale
+
+    def _decode_density(self, feats: torch.Tensor):
+        h = self.density_net(feats)
+        sigma = F.softplus(h[:, 0] + self.density_shift)
+        return sigma, h[:, 1:]
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        grid = self.grid if self.grid.dtype == x.dtype else self.grid.to(x.dtype)
+        return ops.trilinear(grid, self.to_voxel(x).contiguous())
+
+    def density(self, x: torch.Tensor) -> torch.Tensor:
+        return self._decode_density(self.features(x).to(self.grid.dtype))[0]
+
+    def query(self, x: torch.Tensor, d: torch.Tensor):
+        in_dtype = x.dtype
+        x = x.to(self.grid.dtype)
+        sigma, geo = self._decode_density(self.features(x))
+        rgb = torch.sigmoid(self.color_net(torch.cat([geo, sh_encode(d.to(geo.dtype), self.sh_degree)], -1)))
+        return sigma.to(in_dtype), rgb.to(in_dtype)
+
+    @torch.no_grad()
+    def upsample(self, resolution) -> None:
+        """Coarse-to-fine: resample the grid (vertex aligned, trilinear) to a new resolution.
+        The grid becomes a new Parameter, so optimisers holding the old one must be rebuilt."""
+        res = _as_res(resolution)
+        vol = self.grid.permute(3, 0, 1, 2)[None]
+        new = F.interpolate(vol, size=res, mode="trilinear", align_corners=True)[0].permute(1, 2, 3, 0)
+        self.grid = nn.Parameter(new.contiguous())
+
+    def voxel_size(self) -> torch.Tensor:
+        return (self.aabb[1] - self.aabb[0]) / (torch.tensor(self.resolution, device=self.aabb.device) - 1)
+
+
+def default_step(aabb: torch.Tensor, divisions: int = 1024) -> float:
+    """instant-ngp's marching step: sqrt(3) * box size / divisions (largest box side)."""
+    return math.sqrt(3.0) * float((aabb[1] - aabb[0]).max()) / divisions

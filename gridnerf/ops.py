@@ -1,0 +1,137 @@
+"""autograd.Functions around the Warp kernels: the only place where torch meets Warp.
+
+Kernels launch on the device of their inputs and, on CUDA, on torch's current stream, so no
+host-device synchronisation is needed. Outputs are allocated with `_alloc`, which the tests switch to
+NaN-poisoned memory (`poisoned_outputs()`) so that any element a kernel fails to write shows up.
+"""
+from __future__ import annotations
+
+import contextlib
+
+import torch
+import warp as wp
+
+from .kernels import composite as composite_kernels
+from .kernels import trilinear as trilinear_kernels
+
+_POISON = False
+
+
+@contextlib.contextmanager
+def poisoned_outputs():
+    """Within this block every kernel output starts as NaN (int outputs as -1) instead of garbage."""
+    global _POISON
+    old, _POISON = _POISON, True
+    try:
+        yield
+    finally:
+        _POISON = old
+
+
+def _alloc(shape, like: torch.Tensor, dtype=None) -> torch.Tensor:
+    dtype = dtype or like.dtype
+    if _POISON:
+        fill = float("nan") if dtype.is_floating_point else -1
+        return torch.full(shape, fill, dtype=dtype, device=like.device)
+    return torch.empty(shape, dtype=dtype, device=like.device)
+
+
+def launch(kernel, dim, inputs, outputs, device: torch.device):
+    """Launch a Warp kernel on torch tensors (converted with wp.from_torch) on torch's current stream."""
+    if not wp.config.quiet:
+        wp.config.quiet = True  # module-load chatter would drown the progress bar
+    wp.init()
+    conv = [wp.from_torch(t, requires_grad=False) if isinstance(t, torch.Tensor) else t for t in inputs]
+    outs = [wp.from_torch(t, requires_grad=False) for t in outputs]
+    wp_device = wp.device_from_torch(device)
+    stream = wp.stream_from_torch(torch.cuda.current_stream(device)) if device.type == "cuda" else None
+    wp.launch(kernel, dim=dim, inputs=conv, outputs=outs, device=wp_device, stream=stream)
+
+
+class _Trilinear(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, grid, coords):
+        res = grid.shape[:3]
+        feats = grid.shape[3]
+        flat = grid.contiguous().view(-1, feats)
+        coords = coords.contiguous()
+        out = _alloc((coords.shape[0], feats), grid)
+        if coords.shape[0] > 0:
+            launch(trilinear_kernels.trilinear_forward, (coords.shape[0], feats),
+                   [flat, coords, res[0], res[1], res[2]], [out], grid.device)
+        ctx.save_for_backward(coords)
+        ctx.grid_shape = grid.shape
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        (coords,) = ctx.saved_tensors
+        shape = ctx.grid_shape
+        grad_grid = torch.zeros(shape[0] * shape[1] * shape[2], shape[3], dtype=grad_out.dtype,
+                                device=grad_out.device)
+        if coords.shape[0] > 0:
+            launch(trilinear_kernels.trilinear_backward, (coords.shape[0], shape[3]),
+                   [grad_out.contiguous(), coords, shape[0], shape[1], shape[2]], [grad_grid],
+                   grad_out.device)
+        return grad_grid.view(shape), None
+
+
+def trilinear(grid: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+    """Trilinear lookup. grid [X, Y, Z, F], coords [N, 3] in voxel units (same dtype) -> [N, F].
+
+    Differentiable in grid only (coordinates carry no gradient; normals use finite differences).
+    """
+    if coords.dtype != grid.dtype:
+        raise TypeError(f"trilinear: coords dtype {coords.dtype} != grid dtype {grid.dtype}")
+    return _Trilinear.apply(grid, coords)
+
+
+class _Composite(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, sigma, rgb, t_start, t_end, offsets):
+        n_rays = offsets.shape[0] - 1
+        out_rgb = _alloc((n_rays, 3), sigma)
+        opacity = _alloc((n_rays,), sigma)
+        depth = _alloc((n_rays,), sigma)
+        if n_rays > 0:
+            launch(composite_kernels.composite_forward, n_rays, [sigma, rgb, t_start, t_end, offsets],
+                   [out_rgb, opacity, depth], sigma.device)
+        ctx.save_for_backward(sigma, rgb, t_start, t_end, offsets)
+        return out_rgb, opacity, depth
+
+    @staticmethod
+    def backward(ctx, g_rgb, g_opacity, g_depth):
+        sigma, rgb, t_start, t_end, offsets = ctx.saved_tensors
+        n_rays = offsets.shape[0] - 1
+        g_rgb = torch.zeros_like(g_rgb) if g_rgb is None else g_rgb.contiguous()
+        g_opacity = torch.zeros(n_rays, dtype=sigma.dtype, device=sigma.device) if g_opacity is None \
+            else g_opacity.contiguous()
+        g_depth = torch.zeros(n_rays, dtype=sigma.dtype, device=sigma.device) if g_depth is None \
+            else g_depth.contiguous()
+        grad_sigma = _alloc(sigma.shape, sigma)
+        grad_rgb = _alloc(rgb.shape, rgb)
+        if n_rays > 0:
+            launch(composite_kernels.composite_backward, n_rays,
+                   [sigma, rgb, t_start, t_end, offsets, g_rgb, g_opacity, g_depth],
+                   [grad_sigma, grad_rgb], sigma.device)
+        return grad_sigma, grad_rgb, None, None, None
+
+
+def composite(sigma, rgb, t_start, t_end, ray_indices, n_rays: int, background=None):
+    """Volume-render packed samples sorted by ray (Warp kernels, fwd + bwd).
+
+    sigma, t_start, t_end: [S]; rgb: [S, 3]; ray_indices: [S] int, non-decreasing;
+    background: None, [3] or [n_rays, 3]. Returns rgb [n_rays, 3], opacity [n_rays] and depth [n_rays]
+    (weighted mean of sample midpoints, not normalised). Differentiable in sigma and rgb.
+    Samples must be sorted by ray: this is not checked, as a check would synchronise with the host.
+    """
+    from .reference import segment_offsets
+
+    offsets = segment_offsets(ray_indices, n_rays).to(torch.int32)
+    dt = sigma.dtype
+    out_rgb, opacity, depth = _Composite.apply(sigma.contiguous(), rgb.to(dt).contiguous(),
+                                               t_start.to(dt).contiguous(), t_end.to(dt).contiguous(),
+                                               offsets)
+    if background is not None:
+        out_rgb = out_rgb + (1.0 - opacity)[:, None] * background.to(dt).expand(n_rays, 3)
+    return out_rgb, opacity, depth

@@ -1,0 +1,199 @@
+"""Trainer: owns the field, the optimiser, the schedule and the loop. No host sync inside step()."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+
+from .config import Config
+
+from .data.rays import camera_rays, pixel_rays
+from .data.types import SceneData, Split
+from .field import VoxelField, default_step
+from .metrics import psnr, ssim
+from .render import render_rays
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def scene_from_config(cfg: Config, device: torch.device) -> SceneData:
+    sc = cfg.scene
+    kwargs = dict(background=sc.background)
+    from .data import load_scene
+    from .data.procedural import SCENES
+
+    if sc.source in SCENES:
+        kwargs.update(resolution=sc.resolution, n_train=sc.n_train, n_test=sc.n_test, seed=cfg.train.seed)
+    else:
+        kwargs.update(downscale=sc.downscale)
+        if sc.max_images:
+            kwargs.update(max_images=sc.max_images)
+    return load_scene(sc.source, **kwargs)
+
+
+@dataclass
+class EvalResult:
+    psnr: float
+    ssim: float
+    per_view: list[dict]
+    samples_per_ray: float
+    seconds: float
+    images: list[torch.Tensor]
+
+
+class Trainer:
+    """Train a VoxelField on a scene. `step()` runs one optimisation step and returns the loss as a
+    device tensor (reading it is the caller's choice, at its own pace)."""
+
+    def __init__(self, cfg: Config, scene: SceneData | None = None):
+        self.cfg = cfg
+        self.device = resolve_device(cfg.train.device)
+        torch.manual_seed(cfg.train.seed)
+        self.scene = scene if scene is not None else scene_from_config(cfg, self.device)
+        self.aabb = self.scene.aabb.to(self.device).float()
+        self.background = self.scene.background.to(self.device).float()
+        train = self.scene.train
+        self.images = train.images.to(self.device)
+        self.c2w = train.cameras.c2w.to(self.device)
+        self.intrinsics = train.cameras.intrinsics.to(self.device)
+        self.width, self.height = train.cameras.width, train.cameras.height
+        fc = cfg.field
+        self.resolution_schedule = self._resolution_schedule()
+        self.field = VoxelField(self.aabb, self.resolution_schedule[0][1], fc.feat_dim, fc.hidden,
+                                fc.geo_feat_dim, fc.sh_degree, fc.density_shift, fc.init_scale).to(self.device)
+        rc = cfg.render
+        self.eval_step_size = default_step(self.aabb, rc.step_divisions)
+        self.train_step_size = default_step(self.aabb, rc.train_step_divisions or rc.step_divisions)
+        self.estimator = None
+        self.global_step = 0
+        self.train_seconds = 0.0
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.train.seed)
+        self._build_optimizer()
+
+    def _resolution_schedule(self) -> list[tuple[int, int]]:
+        """[(step, resolution)]: geometric growth from initial_resolution to resolution."""
+        fc = self.cfg.field
+        if not fc.initial_resolution or not fc.upsample_steps:
+            return [(0, fc.resolution)]
+        n = len(fc.upsample_steps)
+        ratio = (fc.resolution / fc.initial_resolution) ** (1.0 / n)
+        sched = [(0, fc.initial_resolution)]
+        for i, s in enumerate(sorted(fc.upsample_steps)):
+            res = fc.resolution if i == n - 1 else int(round(fc.initial_resolution * ratio ** (i + 1)))
+            sched.append((s, res))
+        return sched
+
+    def _build_optimizer(self, state=None):
+        tc = self.cfg.train
+        mlp = list(self.field.density_net.parameters()) + list(self.field.color_net.parameters())
+        self.optimizer = torch.optim.Adam([
+            {"params": [self.field.grid], "lr": tc.lr_grid, "name": "grid"},
+            {"params": mlp, "lr": tc.lr_mlp, "name": "mlp"},
+        ], betas=(0.9, 0.99), eps=1e-15)
+        if state is not None:
+            self.optimizer.load_state_dict(state)
+        self._apply_lr()
+
+    def _apply_lr(self):
+        tc = self.cfg.train
+        frac = min(1.0, self.global_step / max(1, tc.steps))
+        scale = tc.lr_decay ** frac
+        for group in self.optimizer.param_groups:
+            base = tc.lr_grid if group["name"] == "grid" else tc.lr_mlp
+            group["lr"] = base * scale
+
+    def _maybe_upsample(self):
+        for s, res in self.resolution_schedule[1:]:
+            if s == self.global_step and tuple(self.field.resolution) != (res,) * 3:
+                self.field.upsample(res)
+                mlp_state = self.optimizer.state_dict()
+                self._build_optimizer()
+                # Keep the MLP's Adam moments; the grid's restart at its new size.
+                mlp_params = self.optimizer.param_groups[1]["params"]
+                old = mlp_state["state"]
+                for i, p in enumerate(mlp_params):
+                    if (i + 1) in old:
+                        self.optimizer.state[p] = {k: v.clone() if torch.is_tensor(v) else v
+                                                   for k, v in old[i + 1].items()}
+
+    def sample_batch(self, n_rays: int):
+        """Random training rays across all pixels of all views: origins, dirs [n, 3], target rgb [n, 3]."""
+        n_img, h, w = self.images.shape[:3]
+        flat = torch.randint(0, n_img * h * w, (n_rays,), device=self.device, generator=self.generator)
+        img = flat // (h * w)
+        pix = flat % (h * w)
+        row, col = pix // w, pix % w
+        u = col.float() + 0.5
+        v = row.float() + 0.5
+        o, d = pixel_rays(self.c2w[img], self.intrinsics[img], u, v)
+        return o, d, self.images[img, row, col]
+
+    def step(self) -> torch.Tensor:
+        self._maybe_upsample()
+        self.field.train()
+        o, d, target = self.sample_batch(self.cfg.train.batch_rays)
+        out = render_rays(self.field, o, d, self.aabb, self.train_step_size, self.background, self.estimator)
+        loss = torch.mean((out.rgb - target) ** 2)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.global_step += 1
+        self._apply_lr()
+        return loss.detach()
+
+    def train(self, steps: int | None = None, max_seconds: float | None = None, callback=None):
+        """Run steps until `steps` (total) or `max_seconds` of this call; callback(trainer, loss) each step."""
+        steps = self.cfg.train.steps if steps is None else steps
+        max_seconds = self.cfg.train.max_seconds if max_seconds is None else max_seconds
+        self._sync()
+        start = time.perf_counter()
+        while self.global_step < steps:
+            loss = self.step()
+            if callback is not None:
+                callback(self, loss)
+            if max_seconds and time.perf_counter() - start >= max_seconds:
+                break
+        self._sync()
+        self.train_seconds += time.perf_counter() - start
+
+    def _sync(self):
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    @torch.no_grad()
+    def render_view(self, split: Split, i: int):
+        cams = split.cameras
+        o, d = camera_rays(cams.c2w[i].to(self.device), cams.intrinsics[i].to(self.device), cams.width,
+                           cams.height)
+        self.field.eval()
+        out = render_rays(self.field, o, d, self.aabb, self.eval_step_size, self.background, self.estimator,
+                          chunk=self.cfg.render.chunk)
+        return out.rgb.reshape(cams.height, cams.width, 3), out
+
+    @torch.no_grad()
+    def evaluate(self, split_name: str = "test", max_views: int = 0, with_ssim: bool = True) -> EvalResult:
+        split = getattr(self.scene, split_name)
+        if split is None or len(split) == 0:
+            raise ValueError(f"scene has no '{split_name}' split")
+        n = len(split) if not max_views else min(max_views, len(split))
+        views, images, spr = [], [], []
+        self._sync()
+        start = time.perf_counter()
+        for i in range(n):
+            img, out = self.render_view(split, i)
+            target = split.images[i].to(self.device)
+            views.append({"view": split.names[i] if split.names else str(i), "psnr": psnr(img, target),
+                          "ssim": ssim(img, target) if with_ssim else torch.tensor(math.nan)})
+            spr.append(out.samples_per_ray.mean())
+            images.append(img.clamp(0, 1).cpu())
+        self._sync()
+        seconds = time.perf_counter() - start
+        per_view = [{k: (float(v) if torch.is_tensor(v) else v) for k, v in row.items()} for row in views]
+        mean = lambda key: sum(r[key] for r in per_view) / len(per_view)
+        return EvalResult(mean("psnr"), mean("ssim"), per_view, float(torch.stack(spr).mean()), seconds, images)

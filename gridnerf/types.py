@@ -1,0 +1,22 @@
+"""Result types shared by the accelerated and the reference renderers."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass
+class RenderOutput:
+    """Per-ray render results: rgb [R, 3], opacity [R], depth [R] (weighted mean of sample
+    midpoints, not normalised by opacity) and samples_per_ray [R] (samples actually evaluated)."""
+
+    rgb: torch.Tensor
+    opacity: torch.Tensor
+    depth: torch.Tensor
+    samples_per_ray: torch.Tensor
+
+    @staticmethod
+    def cat(parts: list["RenderOutput"]) -> "RenderOutput":
+        return RenderOutput(*(torch.cat([getattr(p, k) for p in parts]) for k in
+                              ("rgb", "opacity", "depth", "samples_per_ray")))

@@ -1,0 +1,79 @@
+"""Trilinear interpolation of a dense feature grid, forward and backward (atomic scatter-add).
+
+The grid is stored flat as [X*Y*Z, F] (x slowest, z fastest); coordinates are in voxel units,
+0 .. X-1 along x (vertex aligned), clamped into the grid. Launch both kernels with dim (N, F) so
+neighbouring threads touch neighbouring features (coalesced on the GPU).
+"""
+from typing import Any
+
+import warp as wp
+
+
+@wp.func
+def _cell(c: Any, res: int):
+    """Clamp a coordinate into [0, res-1]; return (lower index, fraction) of its cell."""
+    zero = type(c)(0.0)
+    top = type(c)(float(res - 1))
+    cc = wp.min(wp.max(c, zero), top)
+    base = int(wp.floor(cc))
+    base = wp.min(base, wp.max(res - 2, 0))
+    return base, cc - type(c)(float(base))
+
+
+@wp.func
+def _corner(base: int, bit: int, res: int):
+    return wp.min(base + bit, res - 1)
+
+
+@wp.kernel
+def trilinear_forward(
+    grid: wp.array2d(dtype=Any),
+    coords: wp.array2d(dtype=Any),
+    res_x: int,
+    res_y: int,
+    res_z: int,
+    out: wp.array2d(dtype=Any),
+):
+    i, f = wp.tid()
+    bx, fx = _cell(coords[i, 0], res_x)
+    by, fy = _cell(coords[i, 1], res_y)
+    bz, fz = _cell(coords[i, 2], res_z)
+    one = type(fx)(1.0)
+    acc = type(fx)(0.0)
+    for corner in range(8):
+        dx = corner >> 2
+        dy = (corner >> 1) & 1
+        dz = corner & 1
+        wx = wp.where(dx == 1, fx, one - fx)
+        wy = wp.where(dy == 1, fy, one - fy)
+        wz = wp.where(dz == 1, fz, one - fz)
+        v = (_corner(bx, dx, res_x) * res_y + _corner(by, dy, res_y)) * res_z + _corner(bz, dz, res_z)
+        acc += wx * wy * wz * grid[v, f]
+    out[i, f] = acc
+
+
+@wp.kernel
+def trilinear_backward(
+    grad_out: wp.array2d(dtype=Any),
+    coords: wp.array2d(dtype=Any),
+    res_x: int,
+    res_y: int,
+    res_z: int,
+    grad_grid: wp.array2d(dtype=Any),
+):
+    """grad_grid must be zeroed before the launch: it is accumulated with atomics."""
+    i, f = wp.tid()
+    bx, fx = _cell(coords[i, 0], res_x)
+    by, fy = _cell(coords[i, 1], res_y)
+    bz, fz = _cell(coords[i, 2], res_z)
+    one = type(fx)(1.0)
+    g = grad_out[i, f]
+    for corner in range(8):
+        dx = corner >> 2
+        dy = (corner >> 1) & 1
+        dz = corner & 1
+        wx = wp.where(dx == 1, fx, one - fx)
+        wy = wp.where(dy == 1, fy, one - fy)
+        wz = wp.where(dz == 1, fz, one - fz)
+        v = (_corner(bx, dx, res_x) * res_y + _corner(by, dy, res_y)) * res_z + _corner(bz, dz, res_z)
+        wp.atomic_add(grad_grid, v, f, wx * wy * wz * g)

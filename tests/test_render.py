@@ -1,0 +1,54 @@
+"""The accelerated render path against the dense reference on the same field and samples."""
+import torch
+
+from gridnerf.data.rays import ray_aabb_intersect
+from gridnerf.field import VoxelField
+from gridnerf.reference import render_rays_dense
+from gridnerf.render import render_rays
+
+
+def random_rays(n, gen, device, dtype=torch.float32):
+    """Rays from a shell around the unit box towards points inside it, some missing it."""
+    o = torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    o = 3.0 * o / o.norm(dim=-1, keepdim=True)
+    target = (torch.rand(n, 3, generator=gen, dtype=torch.float64) * 2 - 1) * 1.4
+    d = target - o
+    d = d / d.norm(dim=-1, keepdim=True)
+    return o.to(dtype).to(device), d.to(dtype).to(device)
+
+
+def test_accelerated_equals_reference_fp32(device):
+    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], device=device)
+    field = VoxelField(aabb, resolution=(17, 12, 9), feat_dim=8, hidden=32, geo_feat_dim=7, sh_degree=2,
+                       density_shift=0.0, init_scale=1.0).to(device)
+    o, d = random_rays(300, gen, device)
+    bg = torch.tensor([1.0, 1.0, 1.0], device=device)
+    step = 2 * 3 ** 0.5 / 128
+    with torch.no_grad():
+        fast = render_rays(field, o, d, aabb, step, bg)
+        ref = render_rays_dense(field, o, d, aabb, step, bg)
+    for name in ("rgb", "opacity", "depth"):
+        a, b = getattr(fast, name), getattr(ref, name)
+        assert torch.isfinite(a).all()
+        assert (a - b).abs().max() <= 1e-5, name
+    assert torch.equal(fast.samples_per_ray, ref.samples_per_ray)
+    # Some rays really are opaque-ish and some miss, so the comparison covers both regimes.
+    near, far = ray_aabb_intersect(o, d, aabb)
+    assert (far <= near).any() and (fast.opacity > 0.5).any()
+    miss = far <= near
+    torch.testing.assert_close(fast.rgb[miss], bg.expand(int(miss.sum()), 3))
+    assert (fast.opacity[miss] == 0).all()
+
+
+def test_field_gradients_flow_through_render(device):
+    torch.manual_seed(1)
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], device=device)
+    field = VoxelField(aabb, resolution=8, feat_dim=4, hidden=16, geo_feat_dim=3, sh_degree=1).to(device)
+    gen = torch.Generator().manual_seed(1)
+    o, d = random_rays(64, gen, device)
+    out = render_rays(field, o, d, aabb, 0.05, torch.ones(3, device=device))
+    out.rgb.sum().backward()
+    assert torch.isfinite(field.grid.grad).all() and field.grid.grad.abs().sum() > 0
+    assert all(torch.isfinite(p.grad).all() for p in field.color_net.parameters())
