@@ -11,7 +11,8 @@ def pixel_rays(c2w: torch.Tensor, intrinsics: torch.Tensor, u: torch.Tensor, v: 
     u, v: [N] pixel coordinates (column, row), pixel centres at +0.5.
     Returns origins [N, 3] and unit directions [N, 3].
     """
-    fx, fy, cx, cy = intrinsics.unbind(-1)
+    fx, fy, cx, cy = intrinsics.to(c2w.dtype).unbind(-1)
+    u, v = u.to(c2w.dtype), v.to(c2w.dtype)
     d_cam = torch.stack([(u - cx) / fx, -(v - cy) / fy, -torch.ones_like(u)], -1)
     d = torch.einsum("nij,nj->ni", c2w[:, :3, :3], d_cam)
     d = d / torch.linalg.norm(d, dim=-1, keepdim=True)

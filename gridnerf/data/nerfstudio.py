@@ -1,0 +1,179 @@
+"""instant-ngp / nerfstudio loader: one transforms.json for a real capture.
+
+Conventions chosen here:
+- Poses are the file's OpenGL camera-to-world matrices in the file's own units. instant-ngp's `scale`
+  and `offset` (position -> position * scale + offset) are applied only when the file has one of them
+  (the missing one then takes instant-ngp's default, 0.33 or [0.5, 0.5, 0.5]); instant-ngp's axis
+  cycling is not applied (the box below is a cube, so it does not care).
+- The box is instant-ngp's: the unit cube [0, 1]^3 inflated about its centre 0.5 to side aabb_scale
+  (default 1). With scale/offset in the file that is the box itself; without them it is that box mapped
+  back through instant-ngp's default scale/offset, i.e. centred at 0 with half-side 0.5 * aabb_scale / 0.33
+  (about 1.5 for aabb_scale 1, like the Blender box).
+- Intrinsics fl_x, fl_y, cx, cy, w, h are read per frame, falling back to the top level; fl_x may come
+  from camera_angle_x (fl_y from camera_angle_y, else fl_y = fl_x); cx, cy default to the image centre;
+  w, h default to the image size and must match it when given.
+- Lens distortion (k1, k2, k3, k4, p1, p2 non-zero) and fisheye / equirectangular models are refused.
+- Splits: train_filenames / test_filenames (and val_filenames) when present; otherwise frames sorted by
+  file_path go every 8th (index 0, 8, ...) to test, the rest to train (the nerfstudio / mip-NeRF rule).
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import DataError
+from .blender import (area_downscale, background_colour, box_tensor, check_downscale, check_size, data_error,
+                      evenly_spaced, frames_of, parse_c2w, positive_number, read_image, read_json, require,
+                      resolve_image)
+from .types import Cameras, SceneData, Split
+
+NGP_SCALE = 0.33
+NGP_OFFSET = (0.5, 0.5, 0.5)
+DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
+UNSUPPORTED_MODELS = ("OPENCV_FISHEYE", "FISHEYE", "EQUIRECTANGULAR")
+
+
+def _number(value, key: str, path: Path, where: str) -> float:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise data_error(path, f"{where}: {key!r} must be a finite number, not {value!r}")
+    return float(value)
+
+
+def _check_lens(frame: dict, meta: dict, path: Path, where: str):
+    """Refuse distorted or non-pinhole cameras with one clear line."""
+    for key in DISTORTION_KEYS:
+        value = frame.get(key, meta.get(key, 0.0))
+        if _number(value, key, path, where) != 0.0:
+            raise data_error(path, f"{where}: lens distortion ({key}={value}) is not supported; undistort the "
+                                   "images first (e.g. colmap image_undistorter) and set k1, k2, p1, p2 to 0")
+    model = frame.get("camera_model", meta.get("camera_model", "PINHOLE"))
+    if model in UNSUPPORTED_MODELS or frame.get("is_fisheye", meta.get("is_fisheye", False)):
+        raise data_error(path, f"{where}: camera model {model!r} (fisheye/equirectangular) is not supported; "
+                               "only undistorted pinhole images are")
+
+
+def _intrinsics(frame: dict, meta: dict, width: int, height: int, path: Path, img: Path, where: str):
+    """(fx, fy, cx, cy) in pixels of the full-size image; w, h in the file must match the image."""
+    def get(key):
+        return frame.get(key, meta.get(key))
+
+    for key, actual in (("w", width), ("h", height)):
+        if get(key) is not None and positive_number(get(key), key, path, where) != actual:
+            raise data_error(img, f"image is {width}x{height} but {path.name} says {key}={get(key)} ({where})")
+    if get("fl_x") is not None:
+        fx = positive_number(get("fl_x"), "fl_x", path, where)
+    elif get("camera_angle_x") is not None:
+        fx = 0.5 * width / math.tan(0.5 * positive_number(get("camera_angle_x"), "camera_angle_x", path, where))
+    else:
+        raise data_error(path, f"{where}: missing key 'fl_x' (or 'camera_angle_x')")
+    if get("fl_y") is not None:
+        fy = positive_number(get("fl_y"), "fl_y", path, where)
+    elif get("camera_angle_y") is not None:
+        fy = 0.5 * height / math.tan(0.5 * positive_number(get("camera_angle_y"), "camera_angle_y", path, where))
+    else:
+        fy = fx
+    cx = _number(get("cx"), "cx", path, where) if get("cx") is not None else 0.5 * width
+    cy = _number(get("cy"), "cy", path, where) if get("cy") is not None else 0.5 * height
+    return fx, fy, cx, cy
+
+
+def _scale_offset(meta: dict, path: Path):
+    """(scale, offset [3]) to apply to camera positions, or None when the file has neither key."""
+    if "scale" not in meta and "offset" not in meta:
+        return None
+    scale = positive_number(meta.get("scale", NGP_SCALE), "scale", path)
+    offset = meta.get("offset", NGP_OFFSET)
+    if not (isinstance(offset, list) and len(offset) == 3):
+        raise data_error(path, f"'offset' must be a list of 3 numbers, not {offset!r}")
+    return scale, torch.tensor([_number(v, "offset", path, "top level") for v in offset])
+
+
+def _split_indices(meta: dict, keys: list[str], root: Path, path: Path, test_every: int) -> dict:
+    """{'train': [...], 'test': [...], and 'val' when listed}: indices into frames sorted by file_path."""
+    present = [s for s in ("train", "test", "val") if f"{s}_filenames" in meta]
+    if not present:
+        return {"train": [i for i in range(len(keys)) if i % test_every != 0],
+                "test": [i for i in range(len(keys)) if i % test_every == 0]}
+    base = os.path.abspath(root)
+    lookup = {os.path.normpath(os.path.join(base, k)): i for i, k in enumerate(keys)}
+    out = {}
+    for s in present:
+        names = meta[f"{s}_filenames"]
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise data_error(path, f"'{s}_filenames' must be a list of strings")
+        idx = [lookup.get(os.path.normpath(os.path.join(base, n))) for n in names]
+        if None in idx:
+            raise data_error(path, f"'{s}_filenames' entry {names[idx.index(None)]!r} matches no frame")
+        out[s] = sorted(set(idx))
+    if "test" not in out and "val" in out:
+        out["test"] = out.pop("val")
+    for s, other in (("train", "test"), ("test", "train")):
+        if s not in out:
+            held = set(out[other]) | set(out.get("val", []))
+            out[s] = [i for i in range(len(keys)) if i not in held]
+    return out
+
+
+def load_nerfstudio(source, *, background: str = "white", downscale: int = 1, max_images: int | None = None,
+                    aabb=None, test_every: int = 8) -> SceneData:
+    """Load an instant-ngp / nerfstudio capture (see the module docstring for the conventions).
+
+    source: the dataset folder (holding transforms.json) or the json file itself; image paths are
+    relative to the json's folder. downscale: integer area-filter factor; max_images: evenly spaced
+    frames kept per split; aabb: [2, 3] override of the box. Images [N, H, W, 3] float32.
+    """
+    source = Path(source)
+    path = source / "transforms.json" if source.is_dir() else source
+    if not source.exists():
+        raise data_error(source, "dataset folder not found")
+    root = path.parent
+    meta = read_json(path)
+    bg = background_colour(background)
+    downscale = check_downscale(downscale)
+    if isinstance(test_every, bool) or not isinstance(test_every, int) or test_every < 2:
+        raise DataError(f"test_every must be an integer >= 2, not {test_every!r}")
+    frames = frames_of(meta, path)
+    for i, f in enumerate(frames):
+        require(f, "file_path", path, f"frame {i}")
+    order = sorted(range(len(frames)), key=lambda i: str(frames[i]["file_path"]))
+    frames = [frames[i] for i in order]
+    where = [f"frame {i}" for i in order]
+    keys = [str(f["file_path"]) for f in frames]
+    transform = _scale_offset(meta, path)
+
+    def load(split: str, idx: list[int]) -> Split:
+        if not idx:
+            raise data_error(path, f"split {split!r} is empty")
+        idx = [idx[j] for j in evenly_spaced(len(idx), max_images)]
+        images, c2ws, intr, first = [], [], [], None
+        for i in idx:
+            f, at = frames[i], where[i]
+            _check_lens(f, meta, path, at)
+            c2w = parse_c2w(require(f, "transform_matrix", path, at), path, at)
+            if transform is not None:
+                c2w[:3, 3] = c2w[:3, 3] * transform[0] + transform[1]
+            img_path = resolve_image(root, f["file_path"], path, at)
+            img = read_image(img_path, bg, f"{at} of {path.name}")
+            first = check_size(img, img_path, first, split)
+            intr.append(_intrinsics(f, meta, img.shape[1], img.shape[0], path, img_path, at))
+            images.append(area_downscale(img, downscale))
+            c2ws.append(c2w)
+        if images[0].shape[0] == 0 or images[0].shape[1] == 0:
+            raise data_error(first[2], f"downscale {downscale} leaves no pixels of a {first[0]}x{first[1]} image")
+        cams = Cameras(torch.stack(c2ws), torch.tensor(intr, dtype=torch.float32) / downscale,
+                       images[0].shape[1], images[0].shape[0])
+        return Split(torch.from_numpy(np.stack(images)), cams, [keys[i] for i in idx])
+
+    splits = _split_indices(meta, keys, root, path, test_every)
+    a = positive_number(meta.get("aabb_scale", 1), "aabb_scale", path)
+    if transform is None:
+        default_box = ((-0.5 * a / NGP_SCALE,) * 3, (0.5 * a / NGP_SCALE,) * 3)
+    else:
+        default_box = ((0.5 - 0.5 * a,) * 3, (0.5 + 0.5 * a,) * 3)
+    return SceneData(name=root.resolve().name, train=load("train", splits["train"]), test=load("test", splits["test"]),
+                     aabb=box_tensor(aabb, default_box), background=bg,
+                     val=load("val", splits["val"]) if "val" in splits else None)

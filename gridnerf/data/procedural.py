@@ -1,0 +1,163 @@
+"""Built-in analytic scenes: closed-form density and colour fields, and views rendered from them.
+
+The fields are the ground truth for tests (visibility, occupancy, convergence): they work in any float
+dtype on any device and are differentiable in x. Every object lies well inside the scene box [-1, 1]^3.
+Densities are peak * sigmoid(-sdf / edge) per primitive (finite, smooth, ~0 far outside); colours are
+the density-weighted mean of the primitives' colours times a mild view-dependent factor in [0.9, 1].
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import DataError
+from ..reference import render_rays_dense
+from .blender import background_colour
+from .rays import camera_rays, ray_aabb_intersect
+from .types import Cameras, SceneData, Split
+
+SCENES = ("spheres", "sphere")
+
+_EPS2 = 1e-12  # keeps sqrt differentiable at exactly 0
+_LIGHT = (0.48, 0.6, 0.64)  # unit vector: view-dependent shading direction
+_GOLDEN = math.pi * (3.0 - math.sqrt(5.0))  # golden angle (radians)
+
+
+@dataclass(frozen=True)
+class _Primitive:
+    kind: str  # "sphere" | "box" | "torus"
+    centre: tuple[float, float, float]
+    size: tuple[float, ...]  # sphere (r,), box half-extents (hx, hy, hz), torus (R, r) in its local xz plane
+    colour: tuple[float, float, float]
+    tilt: float = 0.0  # torus: rotation about the x axis (radians)
+
+
+def _sdf(p: _Primitive, x: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """Signed distance [N] to one primitive (negative inside); x: the coordinates as three [N] tensors."""
+    q = [xi - ci for xi, ci in zip(x, p.centre)]
+    if p.kind == "sphere":
+        return torch.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + _EPS2) - p.size[0]
+    if p.kind == "box":
+        q = [qi.abs() - hi for qi, hi in zip(q, p.size)]
+        outside = torch.sqrt(sum(qi.clamp(min=0.0) ** 2 for qi in q) + _EPS2)
+        return outside + torch.maximum(torch.maximum(q[0], q[1]), q[2]).clamp(max=0.0)
+    c, s = math.cos(p.tilt), math.sin(p.tilt)
+    y = c * q[1] - s * q[2]
+    z = s * q[1] + c * q[2]
+    ring = torch.sqrt(q[0] ** 2 + z ** 2 + _EPS2) - p.size[0]
+    return torch.sqrt(ring ** 2 + y ** 2 + _EPS2) - p.size[1]
+
+
+class AnalyticScene:
+    """A union of smooth-edged primitives: query(x [N,3], d [N,3]) -> (sigma [N], rgb [N,3]).
+
+    peak: density inside (per unit length); edge: width of the sigmoid falloff at the surface;
+    view_strength: rgb is scaled by a factor in [1 - view_strength, 1] depending on d.
+    """
+
+    def __init__(self, primitives: list[_Primitive], peak: float, edge: float, view_strength: float = 0.1):
+        self.primitives = primitives
+        self.peak = peak
+        self.edge = edge
+        self.view_strength = view_strength
+
+    def _parts(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-primitive densities [N, P]."""
+        cols = tuple(x.t().contiguous())
+        # The clamp keeps sigmoid out of subnormal floats (30x slower on CPU); the tail is peak * 1e-13.
+        logits = [(_sdf(p, cols) * (-1.0 / self.edge)).clamp(min=-30.0) for p in self.primitives]
+        return torch.sigmoid(torch.stack(logits, -1)) * self.peak
+
+    def density(self, x: torch.Tensor) -> torch.Tensor:
+        """sigma [N] >= 0 at points x [N, 3]."""
+        return self._parts(x).sum(-1)
+
+    def query(self, x: torch.Tensor, d: torch.Tensor):
+        """x, d [N, 3] (d unit) -> sigma [N], rgb [N, 3] in [0, 1]."""
+        parts = self._parts(x)
+        sigma = parts.sum(-1)
+        colours = x.new_tensor([p.colour for p in self.primitives])
+        base = (parts @ colours) / (sigma[:, None] + 1e-6)
+        shade = 1.0 - 0.5 * self.view_strength * (1.0 - d.to(x.dtype) @ x.new_tensor(_LIGHT))
+        return sigma, base * shade[:, None]
+
+    def bounds(self) -> torch.Tensor:
+        """[2, 3] float32 box holding every primitive (before the sigmoid tail)."""
+        centres = torch.tensor([p.centre for p in self.primitives])
+        ext = torch.tensor([p.size if p.kind == "box" else (sum(p.size),) * 3 for p in self.primitives])
+        return torch.stack([(centres - ext).amin(0), (centres + ext).amax(0)])
+
+
+def analytic_field(name: str = "spheres") -> AnalyticScene:
+    """The true field of a built-in scene (see SCENES)."""
+    if name == "sphere":
+        return AnalyticScene([_Primitive("sphere", (0.0, 0.0, 0.0), (0.5,), (0.9, 0.45, 0.2))],
+                             peak=50.0, edge=0.02, view_strength=0.0)
+    if name == "spheres":
+        return AnalyticScene([
+            _Primitive("sphere", (0.35, 0.3, 0.1), (0.3,), (0.9, 0.2, 0.15)),
+            _Primitive("sphere", (-0.4, 0.25, -0.15), (0.25,), (0.15, 0.75, 0.25)),
+            _Primitive("sphere", (0.0, -0.4, 0.25), (0.28,), (0.2, 0.3, 0.9)),
+            _Primitive("sphere", (-0.15, 0.05, 0.55), (0.15,), (0.95, 0.85, 0.2)),
+            _Primitive("box", (0.1, 0.0, -0.5), (0.45, 0.45, 0.08), (0.7, 0.7, 0.72)),
+            _Primitive("torus", (0.0, 0.0, 0.0), (0.7, 0.05), (0.85, 0.4, 0.85), tilt=0.5),
+        ], peak=60.0, edge=0.02)
+    raise DataError(f"unknown built-in scene {name!r}; choose one of {', '.join(SCENES)}")
+
+
+def look_at(positions: torch.Tensor) -> torch.Tensor:
+    """OpenGL camera-to-world [N, 4, 4] for cameras at positions [N, 3] looking at the origin, +Z up."""
+    back = positions / torch.linalg.norm(positions, dim=-1, keepdim=True)
+    up = positions.new_tensor([0.0, 0.0, 1.0]).expand_as(back)
+    up = torch.where((back[:, 2:].abs() > 0.999), positions.new_tensor([0.0, 1.0, 0.0]), up)
+    right = torch.linalg.cross(up, back)
+    right = right / torch.linalg.norm(right, dim=-1, keepdim=True)
+    cam_up = torch.linalg.cross(back, right)
+    c2w = torch.eye(4, dtype=positions.dtype).repeat(positions.shape[0], 1, 1)
+    c2w[:, :3, 0], c2w[:, :3, 1], c2w[:, :3, 2], c2w[:, :3, 3] = right, cam_up, back, positions
+    return c2w
+
+
+def fibonacci_sphere(n: int, radius: float, phase: float = 0.0) -> torch.Tensor:
+    """n points [n, 3] (float64) spread evenly over a sphere by the golden spiral, rotated by phase."""
+    i = torch.arange(n, dtype=torch.float64)
+    z = 1.0 - (2.0 * i + 1.0) / n
+    phi = i * _GOLDEN + phase
+    r = torch.sqrt(1.0 - z * z)
+    return radius * torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], -1)
+
+
+def make_procedural_scene(name: str = "spheres", resolution: int = 64, n_train: int = 48, n_test: int = 8,
+                          background: str = "white", seed: int = 0, device="cpu",
+                          radius: float = 3.2, fov_deg: float = 45.0) -> SceneData:
+    """Render a built-in scene: train views on a golden spiral over the whole sphere, test views on a
+    second spiral offset in azimuth; images [N, resolution, resolution, 3] float32 over the background."""
+    field = analytic_field(name)
+    gen = torch.Generator().manual_seed(seed)
+    phase = float(torch.rand((), generator=gen, dtype=torch.float64)) * 2.0 * math.pi
+    bg = background_colour(background)
+    focal = 0.5 * resolution / math.tan(0.5 * math.radians(fov_deg))
+    # March only the box around the objects: outside it the density is < peak * exp(-10).
+    margin = 10.0 * field.edge
+    lo, hi = field.bounds()
+    render_box = torch.stack([lo - margin, hi + margin]).to(device)
+    step = 2.0 * math.sqrt(3.0) / 256.0  # scene box diagonal / 256
+
+    def split(n: int, phase_n: float, prefix: str) -> Split:
+        c2w = look_at(fibonacci_sphere(n, radius, phase_n)).float().to(device)
+        intr = torch.tensor([focal, focal, 0.5 * resolution, 0.5 * resolution], device=device).repeat(n, 1)
+        o, d = (torch.cat(t) for t in zip(*(camera_rays(c2w[k], intr[k], resolution, resolution)
+                                               for k in range(n))))
+        near, far = ray_aabb_intersect(o, d, render_box)
+        hit = far > near  # rays missing the objects' box see the background only
+        rgb = bg.to(device).repeat(o.shape[0], 1)
+        with torch.no_grad():
+            if hit.any():
+                rgb[hit] = render_rays_dense(field, o[hit], d[hit], render_box, step, bg.to(device), chunk=2048).rgb
+        images = rgb.clamp(0.0, 1.0).reshape(n, resolution, resolution, 3)
+        return Split(images, Cameras(c2w, intr, resolution, resolution), [f"{prefix}_{k:03d}" for k in range(n)])
+
+    return SceneData(name=name, train=split(n_train, phase, "train"), test=split(n_test, phase + 0.5 * _GOLDEN, "test"),
+                     aabb=torch.tensor([[-1.0] * 3, [1.0] * 3], device=device), background=bg.to(device))
