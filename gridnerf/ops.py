@@ -38,8 +38,8 @@ def _alloc(shape, like: torch.Tensor, dtype=None) -> torch.Tensor:
 
 def launch(kernel, dim, inputs, outputs, device: torch.device):
     """Launch a Warp kernel on torch tensors (converted with wp.from_torch) on torch's current stream."""
-    if not wp.config.quiet:
-        wp.config.quiet = True  # module-load chatter would drown the progress bar
+    if wp.config.log_level < wp.LOG_WARNING:
+        wp.config.log_level = wp.LOG_WARNING  # module-load chatter would drown the progress bar
     wp.init()
     conv = [wp.from_torch(t, requires_grad=False) if isinstance(t, torch.Tensor) else t for t in inputs]
     outs = [wp.from_torch(t, requires_grad=False) for t in outputs]

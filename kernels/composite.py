@@ -9,6 +9,9 @@ from typing import Any
 
 import warp as wp
 
+# Gradients are hand-written below: skipping Warp's adjoint code halves compile time.
+wp.set_module_options({"enable_backward": False})
+
 TAU_MAX = 1.0e3  # exp(-1e3) is 0 in float64 as in float32: more optical depth changes nothing.
 
 

@@ -8,6 +8,9 @@ from typing import Any
 
 import warp as wp
 
+# Gradients are hand-written below: skipping Warp's adjoint code halves compile time.
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.func
 def _cell(c: Any, res: int):
