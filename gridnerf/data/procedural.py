@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import DataError
-from ..reference import render_rays_dense
 from .blender import background_colour
 from .rays import camera_rays, ray_aabb_intersect
 from .types import Cameras, SceneData, Split
@@ -155,6 +154,8 @@ def make_procedural_scene(name: str = "spheres", resolution: int = 64, n_train: 
         rgb = bg.to(device).repeat(o.shape[0], 1)
         with torch.no_grad():
             if hit.any():
+                from ..reference import render_rays_dense  # the oracle sits above data/: import late
+
                 rgb[hit] = render_rays_dense(field, o[hit], d[hit], render_box, step, bg.to(device), chunk=2048).rgb
         images = rgb.clamp(0.0, 1.0).reshape(n, resolution, resolution, 3)
         return Split(images, Cameras(c2w, intr, resolution, resolution), [f"{prefix}_{k:03d}" for k in range(n)])
