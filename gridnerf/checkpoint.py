@@ -1,0 +1,255 @@
+"""Checkpoints: everything a Trainer needs to continue bit-for-bit, saved atomically and loaded with
+torch.load(weights_only=True) (a checkpoint from a stranger cannot run code).
+
+Contents (a plain dict of tensors, numbers, strings, lists and dicts):
+  format, version, field (state_dict), grid_resolution, optimizer (state_dict), global_step,
+  train_seconds, generator (the Trainer's torch.Generator state), torch_rng (CPU RNG state),
+  cuda_rng (list, when CUDA is initialised), estimator (state_dict or None), config (resolved TOML).
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .errors import CheckpointError
+
+FORMAT = "gridnerf-checkpoint"
+VERSION = 1
+REQUIRED = ("format", "version", "field", "grid_resolution", "optimizer", "global_step", "train_seconds",
+            "generator", "torch_rng", "config")
+
+
+# --------------------------------------------------------------------------- atomic files
+
+def _fsync_dir(folder: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def atomic_write(path: Path, write) -> None:
+    """Call write(binary file) on a temporary file in path's folder, fsync it, then rename it over path:
+    readers see the old file or the complete new one, never a truncated one."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    atomic_write(path, lambda f: f.write(data))
+
+
+# --------------------------------------------------------------------------- save
+
+def trainer_state(trainer, train_seconds: float | None = None) -> dict:
+    """The checkpoint dict of a Trainer (reads its public attributes; nothing is copied to disk here)."""
+    from .configfile import dumps
+
+    field = trainer.field
+    state = {
+        "format": FORMAT,
+        "version": VERSION,
+        "field": _to_cpu(dict(field.state_dict())),
+        "grid_resolution": [int(r) for r in field.grid.shape[:3]],
+        "optimizer": _to_cpu(trainer.optimizer.state_dict()),
+        "global_step": int(trainer.global_step),
+        "train_seconds": float(trainer.train_seconds if train_seconds is None else train_seconds),
+        "generator": trainer.generator.get_state().cpu(),
+        "torch_rng": torch.get_rng_state(),
+        "config": dumps(trainer.cfg),
+        "estimator": None,
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda_rng"] = [s.cpu() for s in torch.cuda.get_rng_state_all()]
+    est = getattr(trainer, "estimator", None)
+    if est is not None and hasattr(est, "state_dict"):
+        state["estimator"] = _to_cpu(est.state_dict())
+        gens = getattr(est, "_generators", None)  # not (yet) part of its state_dict
+        if isinstance(gens, dict) and gens:
+            state["estimator_generators"] = {str(k): g.get_state().cpu() for k, g in gens.items()}
+    budget = getattr(trainer, "budget", None)
+    if budget is not None:
+        state["budget"] = _budget_state(budget)
+    return state
+
+
+def _to_cpu(obj):
+    if torch.is_tensor(obj):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: _to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_to_cpu(v) for v in obj)
+    return obj
+
+
+def _budget_state(budget) -> dict:
+    """The adaptive ray count of a SampleBudget: its state_dict() when it has one, else its plain number
+    attributes and the last recorded (not yet used) sample demand."""
+    if hasattr(budget, "state_dict"):
+        return _to_cpu(budget.state_dict())
+    event = getattr(budget, "_event", None)
+    if event is not None:
+        event.synchronize()
+    host = getattr(budget, "_host", None)
+    attrs = {k: v for k, v in vars(budget).items() if isinstance(v, (bool, int, float)) and not k.startswith("__")}
+    return {"attrs": attrs, "demand": int(host.reshape(-1)[0]) if host is not None else -1}
+
+
+def _load_budget(budget, st: dict) -> None:
+    if hasattr(budget, "load_state_dict"):
+        budget.load_state_dict(st)
+        return
+    for k, v in st["attrs"].items():
+        setattr(budget, k, v)
+    if getattr(budget, "_pending_rays", 0) and st["demand"] >= 0:
+        # Use the recorded demand now, as the next step's plan would; record() then rebuilds its buffers.
+        budget._host, budget._event = torch.full((1,), int(st["demand"]), dtype=torch.int64), None
+        plan = getattr(budget, "plan", None) or getattr(budget, "n_rays", None)
+        if plan is not None:
+            plan()
+    budget._host = budget._event = None
+    budget._pending_rays = 0
+
+
+def save_checkpoint(trainer, path: Path, train_seconds: float | None = None) -> Path:
+    """Write the trainer's checkpoint to path atomically; returns path."""
+    state = trainer_state(trainer, train_seconds)
+    atomic_write(Path(path), lambda f: torch.save(state, f))
+    return Path(path)
+
+
+# --------------------------------------------------------------------------- load
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    # torch's weights_only refusals are long essays; the first sentence says it.
+    for stop in (". ", " Please", " WeightsUnpickler"):
+        i = text.find(stop)
+        if 0 < i < len(text) - 1:
+            text = text[:i]
+            break
+    return (text[:200] or type(e).__name__)
+
+
+def load_checkpoint(path: Path, map_location="cpu") -> dict:
+    """The checkpoint dict at path; anything missing, truncated, corrupt or foreign -> CheckpointError."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: not a file")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: empty checkpoint file (truncated)")
+    try:
+        with warnings.catch_warnings():  # e.g. "Detected pickle protocol 4": the refusal below says enough
+            warnings.simplefilter("ignore")
+            state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # torch raises many types for damaged or foreign files
+        kind = type(e).__name__
+        if isinstance(e, (EOFError,)) or "ZipArchive" in str(e) or "central directory" in str(e) \
+                or "failed finding" in str(e):
+            raise CheckpointError(f"{path}: truncated or corrupt checkpoint ({_one_line(e)})") from None
+        if "Weights only load failed" in str(e) or "weights_only" in str(e):
+            raise CheckpointError(f"{path}: refused: the file holds objects other than tensors and plain "
+                                  f"data (not a gridnerf checkpoint)") from None
+        raise CheckpointError(f"{path}: not a readable checkpoint ({kind}: {_one_line(e)})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a gridnerf checkpoint")
+    if state.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {state.get('version')!r} is not supported "
+                              f"(expected {VERSION})")
+    missing = [k for k in REQUIRED if k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks {', '.join(missing)}")
+    res = state["grid_resolution"]
+    if not (isinstance(res, (list, tuple)) and len(res) == 3 and all(isinstance(r, int) and r >= 2 for r in res)):
+        raise CheckpointError(f"{path}: bad grid_resolution {res!r}")
+    if not isinstance(state["field"], dict) or "grid" not in state["field"]:
+        raise CheckpointError(f"{path}: checkpoint has no field grid")
+    return state
+
+
+def checkpoint_config(state: dict, path: Path):
+    """The Config stored in a checkpoint."""
+    from .configfile import loads
+    from .errors import ConfigError
+
+    try:
+        return loads(state["config"], f"{path} (stored config)")
+    except ConfigError as e:
+        raise CheckpointError(str(e)) from None
+
+
+def restore_trainer(trainer, state: dict, path: Path | str = "checkpoint", rng: bool = True) -> None:
+    """Load a checkpoint dict into a freshly built Trainer of the same config: field (grid resized to the
+    saved resolution), optimizer state (same param order), step, time, estimator and, with rng, the RNG
+    states (needed to continue training exactly; evaluation does not use them)."""
+    field = trainer.field
+    dev = trainer.device
+    try:
+        grid = state["field"]["grid"]
+        if tuple(grid.shape[:3]) != tuple(state["grid_resolution"]):
+            raise CheckpointError(f"{path}: grid shape {tuple(grid.shape)} does not match grid_resolution "
+                                  f"{state['grid_resolution']}")
+        if tuple(grid.shape) != tuple(field.grid.shape):
+            # coarse-to-fine: the grid Parameter changes shape; replace it, then re-point the optimizer.
+            field.grid = nn.Parameter(torch.empty(grid.shape, dtype=field.grid.dtype, device=dev))
+        field.load_state_dict(state["field"])
+        groups = trainer.optimizer.param_groups
+        for g in groups:
+            if g.get("name") == "grid":
+                g["params"] = [field.grid]
+        trainer.optimizer.load_state_dict(state["optimizer"])
+        est = getattr(trainer, "estimator", None)
+        if est is not None and state.get("estimator") is not None:
+            est.load_state_dict(state["estimator"])
+        elif est is not None and state.get("estimator") is None:
+            raise CheckpointError(f"{path}: the config uses an occupancy estimator but the checkpoint has none")
+        budget = getattr(trainer, "budget", None)
+        if budget is not None and state.get("budget") is not None:
+            _load_budget(budget, state["budget"])
+    except CheckpointError:
+        raise
+    except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as e:
+        raise CheckpointError(f"{path}: does not fit this config ({_one_line(e)})") from None
+    trainer.global_step = int(state["global_step"])
+    trainer.train_seconds = float(state["train_seconds"])
+    if not rng:
+        return
+    try:
+        trainer.generator.set_state(state["generator"].cpu())
+        torch.set_rng_state(state["torch_rng"].cpu())
+        if state.get("cuda_rng") and torch.cuda.is_available():
+            n = min(len(state["cuda_rng"]), torch.cuda.device_count())
+            for i in range(n):
+                torch.cuda.set_rng_state(state["cuda_rng"][i].cpu(), i)
+        gens = state.get("estimator_generators")
+        est = getattr(trainer, "estimator", None)
+        if gens and est is not None and hasattr(est, "_generator"):
+            here = next(iter(est.buffers())).device
+            for key, g_state in gens.items():
+                if key == str(here):  # a generator of another device type cannot take this state
+                    est._generator(here).set_state(g_state.cpu())
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise CheckpointError(f"{path}: cannot restore the RNG state (saved on another device type?): "
+                              f"{_one_line(e)}") from None

@@ -1,0 +1,140 @@
+"""Run directories: RUN/{config.toml, checkpoint.pt, metrics.json, renders/, train.log}.
+
+Scheme: the caller validates everything (config, data, device) first and only then calls
+`RunDir.create`, so bad input never leaves a folder behind. Every file is written atomically (tmp file
+in the same folder + rename). A folder that already holds a run is never reused for a new run: with
+--resume it must hold the same run (the keys in RUN_CONTROL_KEYS may differ), without --resume it is
+refused. A folder that is not empty and holds no run is refused as well.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+from .config import Config
+from .configfile import config_diff, read_config, save_config
+from .checkpoint import atomic_write_bytes
+from .errors import ConfigError, GridNerfError
+
+CONFIG = "config.toml"
+CHECKPOINT = "checkpoint.pt"
+METRICS = "metrics.json"
+LOG = "train.log"
+RENDERS = "renders"
+
+# Keys that steer a run without changing what it is: a resumed run may change them.
+RUN_CONTROL_KEYS = ("train.steps", "train.max_seconds", "train.device", "train.log_every", "train.eval_every",
+                    "train.checkpoint_every", "render.chunk")
+
+
+class RunDir:
+    def __init__(self, path):
+        self.path = Path(path)
+
+    @property
+    def config_path(self) -> Path:
+        return self.path / CONFIG
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.path / CHECKPOINT
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.path / METRICS
+
+    @property
+    def log_path(self) -> Path:
+        return self.path / LOG
+
+    @property
+    def renders(self) -> Path:
+        return self.path / RENDERS
+
+    def __str__(self) -> str:
+        return str(self.path)
+
+    # ------------------------------------------------------------------ state
+
+    def holds_run(self) -> bool:
+        return self.config_path.is_file()
+
+    def has_checkpoint(self) -> bool:
+        return self.checkpoint_path.is_file()
+
+    def read_config(self) -> Config:
+        return read_config(self.config_path)
+
+    def require_run(self) -> "RunDir":
+        """For eval/render/export: the folder must hold a config and a checkpoint."""
+        if not self.path.exists():
+            raise GridNerfError(f"{self.path}: run directory not found")
+        if not self.path.is_dir():
+            raise GridNerfError(f"{self.path}: not a directory")
+        if not self.holds_run():
+            raise GridNerfError(f"{self.path}: not a gridnerf run directory (no {CONFIG})")
+        return self
+
+    def plan_train(self, cfg: Config, resume: bool) -> str:
+        """'new' or 'resume' for `train --out self [--resume]` with resolved config cfg; refuses (raises)
+        when the folder cannot take this run. Creates nothing."""
+        p = self.path
+        if p.exists() and not p.is_dir():
+            raise GridNerfError(f"{p}: exists and is not a directory; choose another --out")
+        if not p.exists() or not any(p.iterdir()):
+            return "new"
+        if not self.holds_run():
+            raise GridNerfError(f"{p}: not empty and not a gridnerf run (no {CONFIG}); choose another --out")
+        try:
+            old = self.read_config()
+        except ConfigError as e:
+            raise GridNerfError(f"{e} (the run directory's config is damaged; choose another --out)") from None
+        diff = config_diff(old, cfg, ignore=RUN_CONTROL_KEYS if resume else ())
+        if diff:
+            more = f" and {len(diff) - 1} more" if len(diff) > 1 else ""
+            raise GridNerfError(f"{p}: already holds a different run ({diff[0]}{more}); choose another --out")
+        if not resume:
+            raise GridNerfError(f"{p}: already holds this run; pass --resume to continue it or choose another --out")
+        return "resume" if self.has_checkpoint() else "new"
+
+    # ------------------------------------------------------------------ writing
+
+    def create(self, cfg: Config) -> "RunDir":
+        """Make the folder (parents too) and write the resolved config. Call after all validation."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, self.config_path)
+        return self
+
+    def update_config(self, cfg: Config) -> None:
+        save_config(cfg, self.config_path)
+
+    def log(self, line: str) -> None:
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        with open(self.log_path, "a", encoding="utf-8") as f:
+            f.write(f"{stamp} {line}\n")
+
+    def write_json(self, name: str, data: dict) -> Path:
+        path = self.path / name
+        atomic_write_bytes(path, (json.dumps(_finite(data), indent=2) + "\n").encode("utf-8"))
+        return path
+
+    def read_metrics(self) -> dict:
+        try:
+            return json.loads(self.metrics_path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise GridNerfError(f"{self.metrics_path}: not found") from None
+        except (OSError, json.JSONDecodeError) as e:
+            raise GridNerfError(f"{self.metrics_path}: unreadable ({e})") from None
+
+
+def _finite(obj):
+    """JSON has no NaN/inf: write them as null."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
