@@ -1,0 +1,115 @@
+"""PyTorch twins of kernels/visibility.py, a dense march of any density function, and closed forms.
+
+Conventions (shared with the kernel): for a point x and unit direction w the ray x + t w is marched over
+[near, far] (its part inside the box, near >= 0, far cut at t_max) at a fixed step;
+V = exp(-sum tau_i) and D = sum_i T_i (1 - exp(-tau_i)) t_mid_i, the discrete int T sigma t dt: D is NOT
+normalised by the opacity 1 - V (the hit depth, given a hit, is D / (1 - V)).
+"""
+from __future__ import annotations
+
+import torch
+
+from .data.rays import ray_aabb_intersect
+from .reference import sanitize_optical_depth, trilinear_torch
+
+__all__ = ["visibility_march_torch", "march_density_fn", "constant_chord_closed_form",
+           "sphere_chord", "box_chord"]
+
+
+def _segments(x, w, aabb, step, t_max):
+    near, far = ray_aabb_intersect(x, w, aabb.to(x))
+    if t_max is not None:
+        far = torch.maximum(torch.minimum(far, t_max.to(x)), near)
+    n_steps = torch.ceil((far - near) / step)
+    k = max(1, int(n_steps.max())) if x.shape[0] else 1
+    i = torch.arange(k, device=x.device, dtype=x.dtype)
+    t0 = near[:, None] + i[None, :] * step
+    t1 = torch.minimum(t0 + step, far[:, None])
+    valid = i[None, :] < n_steps[:, None]
+    return t0, t1, valid
+
+
+def visibility_march_torch(density: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor, w: torch.Tensor,
+                           step: float, occupancy: torch.Tensor | None = None, eps: float = 1e-4,
+                           t_max: torch.Tensor | None = None):
+    """Twin of `gridnerf.ops_visibility.visibility_march`.
+
+    density: vertex grid [X, Y, Z] over aabb [2, 3]; x, w: [N, 3] (w unit); occupancy: None or cells
+    [Ox, Oy, Oz] (bool / uint8, 0 = empty, samples there are skipped); eps: stop after the sample that
+    takes the transmittance below eps (0 = never); t_max: None or [N] (march at most this far).
+    Returns V [N], D [N] and the number of samples evaluated [N] (int32).
+    """
+    dt = x.dtype
+    aabb = aabb.to(device=x.device, dtype=dt)
+    lo, hi = aabb[0], aabb[1]
+    t0, t1, valid = _segments(x, w, aabb, step, t_max)
+    mid = 0.5 * (t0 + t1)
+    p = x[:, None, :] + mid[..., None] * w[:, None, :]
+    res = torch.tensor(density.shape, dtype=dt, device=x.device)
+    coords = (p - lo) * ((res - 1) / (hi - lo))
+    sigma = trilinear_torch(density.to(dt)[..., None], coords.reshape(-1, 3))[:, 0].reshape(mid.shape)
+    tau = sanitize_optical_depth(sigma, t1 - t0)
+    live = valid
+    if occupancy is not None:
+        q = torch.tensor(occupancy.shape, device=x.device)
+        cell = torch.floor((p - lo) / (hi - lo) * q.to(dt)).long()
+        cell = torch.minimum(torch.clamp(cell, min=0), q - 1)
+        occ = occupancy.to(x.device)[cell[..., 0], cell[..., 1], cell[..., 2]] != 0
+        live = live & occ
+    tau = torch.where(live, tau, torch.zeros_like(tau))
+    before = (torch.cumsum(tau.double(), -1) - tau.double()).clamp(min=0.0).to(dt)
+    trans = torch.exp(-before)
+    taken = live & (trans >= eps)
+    tau = torch.where(taken, tau, torch.zeros_like(tau))
+    vis = torch.exp(-tau.double().sum(-1).to(dt))
+    weights = torch.where(taken, trans * (-torch.expm1(-tau)), torch.zeros_like(tau))
+    depth = (weights * mid).sum(-1)
+    return vis, depth, taken.sum(-1).to(torch.int32)
+
+
+def march_density_fn(density_fn, x: torch.Tensor, w: torch.Tensor, aabb: torch.Tensor, step: float,
+                     t_max: torch.Tensor | None = None, chunk: int = 1 << 12):
+    """Brute-force V, D [N] for any density function (density_fn(p [M, 3]) -> sigma [M]): every sample
+    of every ray across the box, no skipping, no early stop (the ground truth for analytic scenes)."""
+    vs, ds = [], []
+    for s in range(0, x.shape[0], chunk):
+        xs, ws = x[s:s + chunk], w[s:s + chunk]
+        t0, t1, valid = _segments(xs, ws, aabb, step, None if t_max is None else t_max[s:s + chunk])
+        mid = 0.5 * (t0 + t1)
+        p = xs[:, None, :] + mid[..., None] * ws[:, None, :]
+        sigma = density_fn(p.reshape(-1, 3)).to(xs.dtype).reshape(mid.shape)
+        tau = torch.where(valid, sanitize_optical_depth(sigma, t1 - t0), torch.zeros_like(mid))
+        before = (torch.cumsum(tau, -1) - tau).clamp(min=0.0)
+        vs.append(torch.exp(-tau.sum(-1)))
+        ds.append((torch.exp(-before) * (-torch.expm1(-tau)) * mid).sum(-1))
+    if not vs:
+        return x.new_zeros(0), x.new_zeros(0)
+    return torch.cat(vs), torch.cat(ds)
+
+
+def constant_chord_closed_form(t_in: torch.Tensor, t_out: torch.Tensor, sigma: float):
+    """V and D for density sigma on [t_in, t_out] of a ray and 0 elsewhere (t_in <= t_out):
+    with L = t_out - t_in, V = exp(-sigma L) and
+    D = int_{t_in}^{t_out} sigma e^{-sigma (t - t_in)} t dt = t_in (1 - e^{-sigma L}) + (1 - (1 + sigma L) e^{-sigma L}) / sigma."""
+    length = (t_out - t_in).clamp(min=0.0)
+    e = torch.exp(-sigma * length)
+    return e, t_in * (1.0 - e) + (1.0 - (1.0 + sigma * length) * e) / sigma
+
+
+def sphere_chord(x: torch.Tensor, w: torch.Tensor, centre, radius: float):
+    """Part [t_in, t_out] (t_in >= 0) of the ray x + t w (w unit) inside a sphere; empty = (0, 0)."""
+    c = torch.as_tensor(centre, dtype=x.dtype, device=x.device)
+    oc = x - c
+    b = (oc * w).sum(-1)
+    disc = b * b - ((oc * oc).sum(-1) - radius * radius)
+    root = torch.sqrt(disc.clamp(min=0.0))
+    t_in = (-b - root).clamp(min=0.0)
+    t_out = (-b + root).clamp(min=0.0)
+    hit = (disc > 0) & (t_out > t_in)
+    zero = torch.zeros_like(t_in)
+    return torch.where(hit, t_in, zero), torch.where(hit, t_out, zero)
+
+
+def box_chord(x: torch.Tensor, w: torch.Tensor, box: torch.Tensor):
+    """Part [t_in, t_out] of the ray inside an axis-aligned box [2, 3] (the slab test)."""
+    return ray_aabb_intersect(x, w, box.to(x))

@@ -1,0 +1,340 @@
+"""NeRV-style visibility head: V(x, w) and D(x, w) in one query, distilled from the density grid.
+
+V(x, w) = exp(-int_0^inf sigma(x + s w) ds) and D(x, w) = int_0^inf T(t) sigma(x + t w) t dt (the expected
+termination depth, NOT normalised by 1 - V; the hit depth given a hit is D / (1 - V)), both to the exit
+of the scene box. Targets come from marching a stop-gradient density vertex grid sampled from the field
+(kernels/visibility.py, with empty-cell skipping), so the head follows the shape and never pulls it.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from . import ops
+from .data.rays import ray_aabb_intersect
+from .ops_visibility import density_grid, occupancy_from_density, visibility_march
+
+
+def fourier_encode(v: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    """[N, C] -> [N, C * (1 + 2 n_freqs)]: v, sin(2^k pi v), cos(2^k pi v)."""
+    if n_freqs <= 0:
+        return v
+    freqs = (2.0 ** torch.arange(n_freqs, device=v.device, dtype=v.dtype)) * math.pi
+    ang = (v[..., None] * freqs).flatten(-2)
+    return torch.cat([v, torch.sin(ang), torch.cos(ang)], -1)
+
+
+def box_exit(x: torch.Tensor, w: torch.Tensor, aabb: torch.Tensor) -> torch.Tensor:
+    """Distance from x along w to the exit of the box [N] (0 for rays that miss it)."""
+    return ray_aabb_intersect(x, w, aabb)[1]
+
+
+class VisibilityHead(nn.Module):
+    """Coarse latent grid [R, R, R, F] (Warp trilinear) + Fourier encodings of the normalised position
+    and of the direction, decoded by a small MLP into V = sigmoid(.) and D = t_exit * sigmoid(.).
+
+    The sigmoid times the box-exit distance keeps D in [0, t_exit] with a gradient everywhere (a clamp
+    of a softplus would stop the gradient wherever it bites).
+    forward(x [N, 3], w [N, 3] unit) -> (V [N], D [N]).
+    """
+
+    def __init__(self, aabb: torch.Tensor, resolution: int = 32, feat_dim: int = 8, hidden: int = 64,
+                 layers: int = 3, dir_freqs: int = 4, pos_freqs: int = 2, init_scale: float = 0.1):
+        super().__init__()
+        self.register_buffer("aabb", aabb.detach().clone().float())
+        self.dir_freqs = dir_freqs
+        self.pos_freqs = pos_freqs
+        self.grid = nn.Parameter(torch.empty(resolution, resolution, resolution, feat_dim)
+                                 .uniform_(-init_scale, init_scale))
+        n_in = feat_dim + 3 * (1 + 2 * dir_freqs) + 3 * (1 + 2 * pos_freqs)
+        mods, width = [], n_in
+        for _ in range(layers):
+            mods += [nn.Linear(width, hidden), nn.ReLU(inplace=True)]
+            width = hidden
+        mods.append(nn.Linear(width, 2))
+        self.mlp = nn.Sequential(*mods)
+        with torch.no_grad():
+            self.mlp[-1].bias.copy_(torch.tensor([2.0, -1.0]))  # start mostly visible, shallow depth
+
+    @property
+    def resolution(self) -> tuple[int, int, int]:
+        return tuple(self.grid.shape[:3])
+
+    def forward(self, x: torch.Tensor, w: torch.Tensor):
+        in_dtype = x.dtype
+        x = x.float()
+        w = w.float()
+        lo, hi = self.aabb[0], self.aabb[1]
+        unit = (x - lo) / (hi - lo)  # 0..1 across the box
+        scale = torch.tensor(self.resolution, dtype=x.dtype, device=x.device) - 1
+        feats = ops.trilinear(self.grid, (unit * scale).contiguous())
+        h = self.mlp(torch.cat([feats, fourier_encode(w, self.dir_freqs),
+                                fourier_encode(2.0 * unit - 1.0, self.pos_freqs)], -1))
+        vis = torch.sigmoid(h[:, 0])
+        depth = box_exit(x, w, self.aabb) * torch.sigmoid(h[:, 1])
+        return vis.to(in_dtype), depth.to(in_dtype)
+
+
+# ----------------------------------------------------------------------------------------- sampling
+
+def sample_directions(n: int, device, generator: torch.Generator | None = None, dtype=torch.float32):
+    """n unit vectors uniform on the sphere [n, 3]."""
+    v = torch.randn(n, 3, device=device, generator=generator, dtype=dtype)
+    return v / torch.linalg.norm(v, dim=-1, keepdim=True).clamp(min=1e-12)
+
+
+def points_from_weights(positions: torch.Tensor, weights: torch.Tensor, n: int, jitter: float = 0.0,
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+    """n points drawn from packed camera-ray samples [S, 3] with probability ~ their weights [S]
+    (no host sync), plus a Gaussian jitter of std `jitter`."""
+    probs = weights.detach().float().clamp(min=0.0) + 1e-12
+    idx = torch.multinomial(probs, n, replacement=True, generator=generator)
+    p = positions.detach()[idx]
+    if jitter > 0:
+        p = p + jitter * torch.randn(p.shape, device=p.device, generator=generator, dtype=p.dtype)
+    return p
+
+
+def points_from_rays(rays_o: torch.Tensor, rays_d: torch.Tensor, depth: torch.Tensor, opacity: torch.Tensor,
+                     n: int, jitter: float = 0.0, generator: torch.Generator | None = None) -> torch.Tensor:
+    """n points near the surfaces seen by camera rays: the expected termination point o + d D / alpha of
+    rays chosen with probability ~ alpha (their total weight), jittered along the ray by N(0, jitter)."""
+    a = opacity.detach().float()
+    idx = torch.multinomial(a.clamp(min=0.0) + 1e-12, n, replacement=True, generator=generator)
+    t = depth.detach()[idx] / a[idx].clamp(min=1e-6)
+    if jitter > 0:
+        t = t + jitter * torch.randn(t.shape, device=t.device, generator=generator, dtype=t.dtype)
+    return rays_o.detach()[idx] + t[:, None] * rays_d.detach()[idx]
+
+
+def points_in_occupied(occupancy: torch.Tensor, aabb: torch.Tensor, n: int,
+                       generator: torch.Generator | None = None) -> torch.Tensor:
+    """n points uniform in the occupied cells of a cell grid [Ox, Oy, Oz] over aabb (no host sync; an
+    all-empty grid falls back to uniform in the box)."""
+    q = occupancy.shape
+    dev = occupancy.device
+    probs = (occupancy.reshape(-1) != 0).float() + 1e-12
+    cell = torch.multinomial(probs, n, replacement=True, generator=generator)
+    cx = cell // (q[1] * q[2])
+    cy = (cell // q[2]) % q[1]
+    cz = cell % q[2]
+    idx = torch.stack([cx, cy, cz], -1).float()
+    u = torch.rand(n, 3, device=dev, generator=generator)
+    lo, hi = aabb[0].to(dev).float(), aabb[1].to(dev).float()
+    size = (hi - lo) / torch.tensor(q, device=dev, dtype=torch.float32)
+    return lo + (idx + u) * size
+
+
+# ----------------------------------------------------------------------------------------- distillation
+
+@dataclass
+class MarchGrid:
+    """A stop-gradient snapshot of the field's density for the target march."""
+
+    density: torch.Tensor           # [X, Y, Z] vertex grid over aabb
+    occupancy: torch.Tensor         # [Ox, Oy, Oz] uint8 cells
+    aabb: torch.Tensor              # [2, 3]
+    step: float
+    eps: float = 1e-4
+
+    @staticmethod
+    def from_field(field, resolution=None, occ_resolution: int | None = None, step: float | None = None,
+                   eps: float = 1e-4, threshold: float = 1e-3) -> "MarchGrid":
+        dens = density_grid(field, resolution)
+        aabb = field.aabb.float()
+        if step is None:
+            voxel = float(((aabb[1] - aabb[0]) / (torch.tensor(dens.shape, device=aabb.device) - 1)).min())
+            step = 0.5 * voxel
+        cells = occ_resolution or max(1, (dens.shape[0] - 1) // 2)
+        return MarchGrid(dens, occupancy_from_density(dens, cells, step, threshold), aabb, step, eps)
+
+    @staticmethod
+    def from_density_fn(density_fn, aabb: torch.Tensor, resolution: int, step: float | None = None,
+                        eps: float = 1e-4, threshold: float = 1e-3) -> "MarchGrid":
+        """The same from any density function (analytic scenes)."""
+        class _F:
+            pass
+        f = _F()
+        f.aabb = aabb
+        f.density = density_fn
+        return MarchGrid.from_field(f, resolution, step=step, eps=eps, threshold=threshold)
+
+    def march(self, x: torch.Tensor, w: torch.Tensor, t_max: torch.Tensor | None = None,
+              skip: bool = True, return_samples: bool = False):
+        return visibility_march(self.density, self.aabb, x.float(), w.float(), self.step,
+                                self.occupancy if skip else None, self.eps, t_max, return_samples)
+
+
+def distill_targets(grid: MarchGrid, x: torch.Tensor, w: torch.Tensor):
+    """Stop-gradient targets (V, D) [N] from marching the density grid."""
+    with torch.no_grad():
+        return grid.march(x.detach(), w.detach())
+
+
+def distill_loss(head: VisibilityHead, grid: MarchGrid, x: torch.Tensor, w: torch.Tensor,
+                 depth_weight: float = 1.0):
+    """MSE on V plus MSE on D in units of the box diagonal; targets under no_grad (the field gets no
+    gradient from this loss). Returns (loss, predicted V, predicted D, target V, target D)."""
+    v_t, d_t = distill_targets(grid, x, w)
+    v, d = head(x, w)
+    diag = float(torch.linalg.norm(grid.aabb[1] - grid.aabb[0]))
+    loss = torch.mean((v - v_t) ** 2) + depth_weight * torch.mean(((d - d_t) / diag) ** 2)
+    return loss, v, d, v_t, d_t
+
+
+class Distiller:
+    """Holds a head, its optimiser and the density snapshot; `step(...)` runs one distillation step.
+
+    Points: a fraction `uniform_fraction` uniform in occupied cells, the rest near surfaces (from the
+    camera rays of the current batch when given, else from the occupied cells too); directions uniform
+    on the sphere. The snapshot is refreshed every `refresh_every` steps (0 = never).
+    """
+
+    def __init__(self, head: VisibilityHead, field=None, grid: MarchGrid | None = None, lr: float = 5e-3,
+                 lr_grid: float = 0.05, weight: float = 1.0, batch: int = 8192, uniform_fraction: float = 0.25,
+                 grid_resolution=None, refresh_every: int = 64, jitter: float | None = None,
+                 generator: torch.Generator | None = None):
+        self.head = head
+        self.field = field
+        self.grid_resolution = grid_resolution
+        self.grid = grid if grid is not None else MarchGrid.from_field(field, grid_resolution)
+        self.weight = weight
+        self.batch = batch
+        self.uniform_fraction = uniform_fraction
+        self.refresh_every = refresh_every
+        aabb = head.aabb
+        self.jitter = jitter if jitter is not None else 2.0 * self.grid.step
+        self.generator = generator
+        self.optimizer = torch.optim.Adam([
+            {"params": [head.grid], "lr": lr_grid},
+            {"params": list(head.mlp.parameters()), "lr": lr},
+        ], betas=(0.9, 0.99), eps=1e-15)
+        self.steps = 0
+        self._aabb = aabb
+
+    def refresh(self):
+        if self.field is not None:
+            self.grid = MarchGrid.from_field(self.field, self.grid_resolution, step=self.grid.step,
+                                             eps=self.grid.eps)
+
+    def sample(self, rays=None):
+        n_uni = int(round(self.batch * self.uniform_fraction)) if rays is not None else self.batch
+        parts = [points_in_occupied(self.grid.occupancy, self.grid.aabb, n_uni, self.generator)]
+        if rays is not None and self.batch - n_uni > 0:
+            o, d, depth, opacity = rays
+            parts.append(points_from_rays(o, d, depth, opacity, self.batch - n_uni, self.jitter, self.generator))
+        x = torch.cat(parts).float()
+        lo, hi = self.grid.aabb[0], self.grid.aabb[1]
+        x = torch.minimum(torch.maximum(x, lo), hi)
+        w = sample_directions(x.shape[0], x.device, self.generator)
+        return x, w
+
+    def step(self, rays=None) -> torch.Tensor:
+        """rays: None or (origins, dirs, depth, opacity) of the current camera batch."""
+        if self.refresh_every and self.steps and self.steps % self.refresh_every == 0:
+            self.refresh()
+        x, w = self.sample(rays)
+        loss = self.weight * distill_loss(self.head, self.grid, x, w)[0]
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.steps += 1
+        return loss.detach()
+
+
+@torch.no_grad()
+def evaluate_head(head: VisibilityHead, grid: MarchGrid, x: torch.Tensor, w: torch.Tensor,
+                  chunk: int = 1 << 16) -> dict:
+    """Mean |V - V_t|, median |D - D_t| (and in voxels of the grid) on held-out pairs."""
+    dv, dd = [], []
+    for s in range(0, x.shape[0], chunk):
+        v_t, d_t = grid.march(x[s:s + chunk], w[s:s + chunk])
+        v, d = head(x[s:s + chunk], w[s:s + chunk])
+        dv.append((v - v_t).abs())
+        dd.append((d - d_t).abs())
+    dv, dd = torch.cat(dv), torch.cat(dd)
+    voxel = float(((grid.aabb[1] - grid.aabb[0]) / (torch.tensor(grid.density.shape, device=dv.device) - 1)).max())
+    return {"mean_abs_v": float(dv.mean()), "median_abs_d": float(dd.median()),
+            "median_abs_d_voxels": float(dd.median()) / voxel, "voxel": voxel, "n": int(x.shape[0])}
+
+
+# ----------------------------------------------------------------------------------------- from config / runs
+
+def head_from_config(vc, aabb: torch.Tensor) -> VisibilityHead:
+    """A VisibilityHead from a VisibilityConfig ([visibility] section)."""
+    return VisibilityHead(aabb, vc.resolution, vc.feat_dim, vc.hidden, vc.layers, vc.dir_freqs, vc.pos_freqs)
+
+
+class JointDistillation:
+    """The Trainer hook for joint distillation ([visibility] enabled = true).
+
+    Wire-up in Trainer: in __init__, `self.visibility = JointDistillation.from_trainer(self)` (None unless
+    enabled); at the end of step(), after the field's optimiser step,
+    `if self.visibility is not None: self.visibility.after_step(self, o, d, out)`.
+    The head has its own optimiser; its targets are stop-gradient, so the field's update is unchanged.
+    """
+
+    def __init__(self, vc, field, aabb: torch.Tensor, generator: torch.Generator | None = None):
+        self.cfg = vc
+        self.head = head_from_config(vc, aabb).to(aabb.device)
+        self.field = field
+        self.generator = generator
+        self.distiller: Distiller | None = None
+
+    @staticmethod
+    def from_trainer(trainer) -> "JointDistillation | None":
+        vc = getattr(trainer.cfg, "visibility", None)
+        if vc is None or not vc.enabled:
+            return None
+        return JointDistillation(vc, trainer.field, trainer.aabb)
+
+    def after_step(self, trainer, rays_o, rays_d, out) -> torch.Tensor | None:
+        vc = self.cfg
+        step = trainer.global_step
+        if step < vc.warmup_steps or (vc.every > 1 and step % vc.every):
+            return None
+        if self.distiller is None:
+            self.distiller = Distiller(self.head, field=trainer.field, lr=vc.lr, lr_grid=vc.lr_grid,
+                                       weight=vc.weight, batch=vc.batch, uniform_fraction=vc.uniform_fraction,
+                                       grid_resolution=vc.grid_resolution or None,
+                                       refresh_every=vc.refresh_every, generator=self.generator)
+        self.distiller.field = trainer.field  # the grid may have been upsampled (a new Parameter)
+        return self.distiller.step((rays_o, rays_d, out.depth, out.opacity))
+
+    def state_dict(self) -> dict:
+        return {"head": self.head.state_dict(), "steps": self.distiller.steps if self.distiller else 0}
+
+
+def save_head(head: VisibilityHead, vc, path, extra: dict | None = None) -> None:
+    """RUN/visibility.pt: the head's state_dict, its config and metrics (loads with weights_only=True)."""
+    import dataclasses
+    import io
+
+    from .checkpoint import atomic_write_bytes
+
+    buf = io.BytesIO()
+    torch.save({"format": "gridnerf-visibility", "version": 1,
+                "head": {k: v.detach().cpu() for k, v in head.state_dict().items()},
+                "config": dataclasses.asdict(vc), "extra": extra or {}}, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_head(path, aabb: torch.Tensor, device="cpu") -> VisibilityHead:
+    from .config import VisibilityConfig
+    from .errors import CheckpointError
+
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no visibility head (run `gridnerf distill RUN` first)") from None
+    except Exception as e:  # noqa: BLE001
+        raise CheckpointError(f"{path}: not a readable visibility head ({type(e).__name__})") from None
+    if not isinstance(state, dict) or state.get("format") != "gridnerf-visibility":
+        raise CheckpointError(f"{path}: not a gridnerf visibility head")
+    known = {k: v for k, v in state["config"].items() if k in VisibilityConfig.__dataclass_fields__}
+    head = head_from_config(VisibilityConfig(**known), aabb).to(device)
+    head.load_state_dict(state["head"])
+    return head

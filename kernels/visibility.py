@@ -1,0 +1,169 @@
+"""Visibility and termination depth by marching a dense density grid (one thread per (x, w) pair).
+
+For a point x and a unit direction w the kernel marches the segment [near, far] of the ray x + t w,
+where [near, far] is the part inside the box (near clamped to >= 0) cut at t_max, at a fixed step
+(samples [near + i step, min(near + (i+1) step, far)], the rule of `reference.uniform_samples`) and
+returns
+
+    V = exp(-sum_i tau_i)                          (transmittance to the box exit)
+    D = sum_i T_i (1 - exp(-tau_i)) t_mid_i        (expected termination depth, NOT normalised by 1 - V)
+
+with tau_i = sigma(t_mid_i) * (t1_i - t0_i) sanitised like kernels/composite.py. D is the discrete
+form of int T(t) sigma(t) t dt, the convention of `composite`'s depth; the depth of the hit point,
+given that the ray hits, is D / (1 - V).
+
+The density is a vertex grid [X, Y, Z] over the box (voxel coordinate (p - lo) / (hi - lo) * (res - 1),
+trilinear, clamped: the lookup of kernels/trilinear.py). An optional occupancy grid [Ox, Oy, Oz] of
+cells over the same box (uint8, 0 = empty) makes the march skip every sample whose midpoint lies in an
+empty cell, jumping straight past the cell; such samples count as tau = 0. The march stops after the
+first sample that leaves the transmittance below eps (eps = 0: never). Both rules are mirrored exactly
+by the PyTorch twin `gridnerf.twins_visibility.visibility_march_torch`.
+
+params = [lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, step, eps] in the dtype of the points.
+"""
+from typing import Any
+
+import warp as wp
+
+from .composite import kahan_add, one_minus_exp_neg, sanitized_tau
+from .trilinear import _cell, _corner
+
+
+@wp.func
+def _density_at(density: wp.array3d(dtype=Any), cx: Any, cy: Any, cz: Any):
+    rx = density.shape[0]
+    ry = density.shape[1]
+    rz = density.shape[2]
+    bx, fx = _cell(cx, rx)
+    by, fy = _cell(cy, ry)
+    bz, fz = _cell(cz, rz)
+    one = type(fx)(1.0)
+    acc = type(fx)(0.0)
+    for corner in range(8):
+        dx = corner >> 2
+        dy = (corner >> 1) & 1
+        dz = corner & 1
+        wx = wp.where(dx == 1, fx, one - fx)
+        wy = wp.where(dy == 1, fy, one - fy)
+        wz = wp.where(dz == 1, fz, one - fz)
+        acc += wx * wy * wz * density[_corner(bx, dx, rx), _corner(by, dy, ry), _corner(bz, dz, rz)]
+    return acc
+
+
+@wp.func
+def _slab(o: Any, d: Any, lo: Any, hi: Any):
+    """Entry and exit of the ray o + t d across [lo, hi] on one axis (a zero d gives +-huge)."""
+    tiny = type(d)(1.0e-30)
+    safe = d
+    if wp.abs(d) < tiny:
+        safe = wp.where(d < type(d)(0.0), -tiny, tiny)
+    inv = type(d)(1.0) / safe
+    t0 = (lo - o) * inv
+    t1 = (hi - o) * inv
+    return wp.min(t0, t1), wp.max(t0, t1)
+
+
+@wp.func
+def _cell_exit(p: Any, d: Any, lo: Any, size: Any):
+    """Distance along d from p to the exit of the cell [lo, lo + size] on one axis (huge if d = 0)."""
+    zero = type(d)(0.0)
+    if d > zero:
+        return (lo + size - p) / d
+    if d < zero:
+        return (lo - p) / d
+    return type(d)(1.0e30)
+
+
+@wp.func
+def _cell_index(p: Any, lo: Any, hi: Any, res: int):
+    c = (p - lo) / (hi - lo) * type(p)(float(res))
+    return wp.min(wp.max(int(wp.floor(c)), 0), res - 1)
+
+
+@wp.kernel
+def visibility_march(
+    density: wp.array3d(dtype=Any),
+    occupancy: wp.array3d(dtype=wp.uint8),
+    use_occupancy: int,
+    params: wp.array(dtype=Any),
+    origins: wp.array2d(dtype=Any),
+    dirs: wp.array2d(dtype=Any),
+    t_max: wp.array(dtype=Any),
+    out_vis: wp.array(dtype=Any),
+    out_depth: wp.array(dtype=Any),
+    out_samples: wp.array(dtype=wp.int32),
+):
+    r = wp.tid()
+    zero = params.dtype(0.0)
+    half = params.dtype(0.5)
+    lo_x = params[0]
+    lo_y = params[1]
+    lo_z = params[2]
+    hi_x = params[3]
+    hi_y = params[4]
+    hi_z = params[5]
+    step = params[6]
+    eps = params[7]
+    ox = origins[r, 0]
+    oy = origins[r, 1]
+    oz = origins[r, 2]
+    dx = dirs[r, 0]
+    dy = dirs[r, 1]
+    dz = dirs[r, 2]
+    ax0, ax1 = _slab(ox, dx, lo_x, hi_x)
+    ay0, ay1 = _slab(oy, dy, lo_y, hi_y)
+    az0, az1 = _slab(oz, dz, lo_z, hi_z)
+    near = wp.max(wp.max(wp.max(ax0, ay0), az0), zero)
+    far = wp.min(wp.min(wp.min(ax1, ay1), az1), t_max[r])
+    far = wp.max(far, near)
+    rx = density.shape[0]
+    ry = density.shape[1]
+    rz = density.shape[2]
+    gx = params.dtype(float(rx - 1)) / (hi_x - lo_x)
+    gy = params.dtype(float(ry - 1)) / (hi_y - lo_y)
+    gz = params.dtype(float(rz - 1)) / (hi_z - lo_z)
+    qx = occupancy.shape[0]
+    qy = occupancy.shape[1]
+    qz = occupancy.shape[2]
+    n_steps = int(wp.ceil((far - near) / step))
+    tau_acc = zero
+    tau_err = zero
+    dep = zero
+    count = int(0)
+    i = int(0)
+    while i < n_steps:
+        t0 = near + params.dtype(float(i)) * step
+        t1 = wp.min(t0 + step, far)
+        tm = half * (t0 + t1)
+        px = ox + tm * dx
+        py = oy + tm * dy
+        pz = oz + tm * dz
+        if use_occupancy != 0:
+            cx = _cell_index(px, lo_x, hi_x, qx)
+            cy = _cell_index(py, lo_y, hi_y, qy)
+            cz = _cell_index(pz, lo_z, hi_z, qz)
+            if occupancy[cx, cy, cz] == wp.uint8(0):
+                sx = (hi_x - lo_x) / params.dtype(float(qx))
+                sy = (hi_y - lo_y) / params.dtype(float(qy))
+                sz = (hi_z - lo_z) / params.dtype(float(qz))
+                ex = _cell_exit(px, dx, lo_x + params.dtype(float(cx)) * sx, sx)
+                ey = _cell_exit(py, dy, lo_y + params.dtype(float(cy)) * sy, sy)
+                ez = _cell_exit(pz, dz, lo_z + params.dtype(float(cz)) * sz, sz)
+                t_exit = tm + wp.min(wp.min(ex, ey), ez)
+                # First sample whose midpoint near + (j + 1/2) step lies at or past the cell's exit:
+                # every sample in between has its midpoint inside this empty cell.
+                j = int(wp.ceil((t_exit - near) / step - half))
+                i = wp.max(i + 1, j)
+                continue
+        sigma = _density_at(density, (px - lo_x) * gx, (py - lo_y) * gy, (pz - lo_z) * gz)
+        tau, _pass = sanitized_tau(sigma, t0, t1)
+        w = wp.exp(-tau_acc) * one_minus_exp_neg(tau)
+        dep += w * tm
+        tau_acc, tau_err = kahan_add(tau_acc, tau_err, tau)
+        count += 1
+        i += 1
+        if wp.exp(-tau_acc) < eps:
+            break
+    out_vis[r] = wp.exp(-tau_acc)
+    out_depth[r] = dep
+    out_samples[r] = count

@@ -1,0 +1,207 @@
+"""Visibility march kernel vs its twin, closed forms (slab, sphere), the head, and stop-gradient."""
+import math
+
+import pytest
+import torch
+
+import gridnerf.data  # noqa: F401  (import order: data before reference)
+from gridnerf import ops
+from gridnerf.ops_visibility import occupancy_from_density, visibility_march
+from gridnerf.twins_visibility import (box_chord, constant_chord_closed_form, sphere_chord,
+                                       visibility_march_torch)
+from gridnerf.visibility import (Distiller, MarchGrid, VisibilityHead, distill_loss, evaluate_head,
+                                 points_in_occupied, sample_directions)
+
+
+def unit(v):
+    return v / torch.linalg.norm(v, dim=-1, keepdim=True)
+
+
+def random_case(n, res, dtype, device, gen, occ_res=None):
+    dens = (torch.rand(*res, generator=gen, dtype=torch.float64) * 6.0).to(dtype).to(device)
+    aabb = torch.tensor([[-1.0, -0.6, -1.3], [1.1, 0.7, 0.9]], dtype=dtype, device=device)
+    x = (torch.rand(n, 3, generator=gen, dtype=torch.float64) * 2.8 - 1.4).to(dtype).to(device)
+    w = unit(torch.randn(n, 3, generator=gen, dtype=torch.float64)).to(dtype).to(device)
+    occ = None
+    if occ_res is not None:
+        occ = (torch.rand(*occ_res, generator=gen) > 0.4).to(torch.uint8).to(device)
+    return dens, aabb, x, w, occ
+
+
+@pytest.mark.parametrize("n", [1, 7, 513])
+@pytest.mark.parametrize("res,occ_res", [((2, 2, 2), None), ((5, 3, 7), (3, 2, 5)), ((17, 9, 12), (6, 5, 7)),
+                                         ((17, 9, 12), (1, 1, 1))])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("eps", [0.0, 1e-2])
+def test_visibility_kernel_matches_twin(device, n, res, occ_res, dtype, eps):
+    gen = torch.Generator().manual_seed(n * 13 + res[0])
+    dens, aabb, x, w, occ = random_case(n, res, dtype, device, gen, occ_res)
+    step = 0.037
+    with ops.poisoned_outputs():
+        vis, depth, samples = visibility_march(dens, aabb, x, w, step, occ, eps, return_samples=True)
+    v_t, d_t, s_t = visibility_march_torch(dens, aabb, x, w, step, occ, eps)
+    assert torch.isfinite(vis).all() and torch.isfinite(depth).all() and (samples >= 0).all()
+    tol = 2e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(vis, v_t, atol=tol, rtol=tol)
+    torch.testing.assert_close(depth, d_t, atol=tol * 4, rtol=tol)
+    if device.type == "cpu":
+        assert torch.equal(samples, s_t)
+    else:  # FMA may move a midpoint across a cell face: allow a rare off-by-one
+        assert (samples - s_t).abs().le(1).all()
+    assert (vis >= 0).all() and (vis <= 1).all() and (depth >= 0).all()
+
+
+def test_visibility_t_max_and_empty(device):
+    gen = torch.Generator().manual_seed(2)
+    dens, aabb, x, w, _ = random_case(64, (6, 6, 6), torch.float64, device, gen)
+    t_max = torch.rand(64, generator=gen, dtype=torch.float64).to(device) * 1.5
+    vis, depth = visibility_march(dens, aabb, x, w, 0.02, None, 0.0, t_max)
+    v_t, d_t, _ = visibility_march_torch(dens, aabb, x, w, 0.02, None, 0.0, t_max)
+    torch.testing.assert_close(vis, v_t, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(depth, d_t, atol=1e-12, rtol=1e-12)
+    v0, d0 = visibility_march(dens, aabb, x[:0], w[:0], 0.02)
+    assert v0.shape == (0,) and d0.shape == (0,)
+
+
+def test_slab_closed_form(device):
+    """Uniform density sigma filling a slab-shaped box: V = exp(-sigma L), D in closed form."""
+    sigma = 2.5
+    slab = torch.tensor([[-1.0, -1.0, -0.25], [1.0, 1.0, 0.25]], dtype=torch.float64, device=device)
+    dens = torch.full((4, 4, 3), sigma, dtype=torch.float64, device=device)
+    gen = torch.Generator().manual_seed(4)
+    n = 400
+    x = (torch.rand(n, 3, generator=gen, dtype=torch.float64) * 2 - 1).to(device) * torch.tensor(
+        [0.9, 0.9, 0.6], dtype=torch.float64, device=device)  # inside and outside the slab
+    w = unit(torch.randn(n, 3, generator=gen, dtype=torch.float64)).to(device)
+    step = 1e-3
+    vis, depth = visibility_march(dens, slab, x, w, step, None, 0.0)
+    t_in, t_out = box_chord(x, w, slab)
+    v_c, d_c = constant_chord_closed_form(t_in, t_out, sigma)
+    torch.testing.assert_close(vis, v_c, atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(depth, d_c, atol=2e-6, rtol=0)
+    # and the cut at t_max is the same closed form on [t_in, min(t_out, t_max)]
+    t_max = torch.full((n,), 0.3, dtype=torch.float64, device=device)
+    vis, depth = visibility_march(dens, slab, x, w, step, None, 0.0, t_max)
+    v_c, d_c = constant_chord_closed_form(torch.minimum(t_in, t_max), torch.minimum(t_out, t_max), sigma)
+    torch.testing.assert_close(vis, v_c, atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(depth, d_c, atol=2e-6, rtol=0)
+
+
+def sphere_grid(res, radius, sigma, device):
+    """Constant density sigma in a sphere, sampled on a vertex grid over [-1, 1]^3 with a one-voxel
+    linear ramp across the surface (the antialiased indicator: its chord integrals match the sharp one
+    to second order in the voxel size)."""
+    axis = torch.linspace(-1.0, 1.0, res, dtype=torch.float64)
+    p = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1)
+    h = 2.0 / (res - 1)
+    sdf = torch.linalg.norm(p, dim=-1) - radius
+    return (sigma * torch.clamp(0.5 - sdf / h, 0.0, 1.0)).to(device), h
+
+
+@pytest.mark.parametrize("skip", [False, True])
+def test_sphere_closed_form(device, skip):
+    radius, sigma = 0.5, 3.0
+    dens, h = sphere_grid(129, radius, sigma, device)
+    aabb = torch.tensor([[-1.0] * 3, [1.0] * 3], dtype=torch.float64, device=device)
+    gen = torch.Generator().manual_seed(6)
+    n = 2000
+    x = (torch.rand(n, 3, generator=gen, dtype=torch.float64) * 1.6 - 0.8).to(device)
+    w = unit(torch.randn(n, 3, generator=gen, dtype=torch.float64)).to(device)
+    step = 0.25 * h
+    occ = occupancy_from_density(dens, 32, step) if skip else None
+    vis, depth, samples = visibility_march(dens, aabb, x, w, step, occ, 0.0, return_samples=True)
+    t_in, t_out = sphere_chord(x, w, (0.0, 0.0, 0.0), radius)
+    v_c, d_c = constant_chord_closed_form(t_in, t_out, sigma)
+    err_v = (vis - v_c).abs()
+    err_d = (depth - d_c).abs()
+    assert float(err_v.mean()) < 2e-3 and float(err_d.mean()) < 2e-3
+    # Away from grazing chords and from starts inside the ramp, every ray is close.
+    miss = torch.linalg.norm(torch.linalg.cross(x, w), dim=-1)  # closest approach to the centre
+    clean = ((miss - radius).abs() > 2 * h) & ((torch.linalg.norm(x, dim=-1) - radius).abs() > 2 * h)
+    assert float(clean.double().mean()) > 0.8
+    assert float(err_v[clean].max()) < 0.01 and float(err_d[clean].max()) < 0.01
+    if skip:  # skipping changes nothing but the work
+        v_full, d_full, s_full = visibility_march(dens, aabb, x, w, step, None, 0.0, return_samples=True)
+        torch.testing.assert_close(vis, v_full, atol=1e-12, rtol=0)
+        torch.testing.assert_close(depth, d_full, atol=1e-12, rtol=0)
+        assert float(samples.double().mean()) < 0.5 * float(s_full.double().mean())
+
+
+def test_early_stop_close_to_full(device):
+    dens, h = sphere_grid(33, 0.6, 40.0, device)
+    aabb = torch.tensor([[-1.0] * 3, [1.0] * 3], dtype=torch.float32, device=device)
+    gen = torch.Generator().manual_seed(8)
+    x = (torch.rand(300, 3, generator=gen) * 2 - 1).to(device)
+    w = unit(torch.randn(300, 3, generator=gen)).to(device)
+    eps = 1e-4
+    v0, d0, s0 = visibility_march(dens, aabb, x, w, 0.5 * h, None, 0.0, return_samples=True)
+    v1, d1, s1 = visibility_march(dens, aabb, x, w, 0.5 * h, None, eps, return_samples=True)
+    assert float((v1 - v0).abs().max()) <= eps and float((d1 - d0).abs().max()) <= eps * 2 * math.sqrt(3)
+    assert int(s1.sum()) < int(s0.sum())
+
+
+# ----------------------------------------------------------------------------------------- the head
+
+def _sphere_scene_grid(res=48):
+    from gridnerf.data.procedural import analytic_field
+
+    f = analytic_field("sphere")
+    aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    return MarchGrid.from_density_fn(f.density, aabb, res), aabb
+
+
+def test_head_shapes_and_bounds():
+    aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    head = VisibilityHead(aabb, resolution=5, feat_dim=3)
+    for n in (1, 7):
+        x = torch.rand(n, 3) * 2 - 1
+        w = sample_directions(n, "cpu")
+        v, d = head(x, w)
+        assert v.shape == (n,) and d.shape == (n,)
+        exit_ = gridnerf.data.rays.ray_aabb_intersect(x, w, aabb)[1]
+        assert (v > 0).all() and (v < 1).all() and (d >= 0).all() and (d <= exit_ + 1e-6).all()
+
+
+def test_head_reaches_accuracy_on_tiny_scene():
+    torch.manual_seed(0)
+    grid, aabb = _sphere_scene_grid()
+    head = VisibilityHead(aabb, resolution=16, feat_dim=8)
+    gen = torch.Generator().manual_seed(1)
+    dist = Distiller(head, grid=grid, batch=2048, uniform_fraction=1.0, refresh_every=0, generator=gen)
+    for _ in range(400):
+        dist.step()
+    held = torch.Generator().manual_seed(99)
+    x = points_in_occupied(grid.occupancy, aabb, 4000, held)
+    w = sample_directions(4000, "cpu", held)
+    stats = evaluate_head(head, grid, x, w)
+    assert stats["mean_abs_v"] < 0.04, stats
+    assert stats["median_abs_d_voxels"] < 1.0, stats
+
+
+def test_distillation_is_stop_gradient():
+    """A distillation step changes the head only: field parameters stay bit-identical, grads None."""
+    from gridnerf.field import VoxelField
+
+    torch.manual_seed(0)
+    aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    field = VoxelField(aabb, resolution=9, feat_dim=4, hidden=16, geo_feat_dim=3, sh_degree=1,
+                       density_shift=1.0)
+    before = {k: v.detach().clone() for k, v in field.state_dict().items()}
+    head = VisibilityHead(aabb, resolution=5, feat_dim=4)
+    head_before = [p.detach().clone() for p in head.parameters()]
+    dist = Distiller(head, field=field, grid_resolution=9, batch=256, refresh_every=1)
+    # a rays batch too, built from the field's own render, with grad enabled on the field
+    o = torch.tensor([[0.0, 0.0, 3.0]]).repeat(32, 1)
+    d = unit(torch.tensor([[0.0, 0.0, -1.0]]) + 0.1 * torch.randn(32, 3))
+    from gridnerf.render import render_rays
+
+    out = render_rays(field, o, d, aabb, 0.05)
+    for _ in range(3):
+        dist.step((o, d, out.depth, out.opacity))
+    loss = distill_loss(head, dist.grid, torch.rand(64, 3) * 2 - 1, sample_directions(64, "cpu"))[0]
+    loss.backward()
+    for k, v in field.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    for p in field.parameters():
+        assert p.grad is None
+    assert any(not torch.equal(a, b) for a, b in zip(head.parameters(), head_before))
