@@ -31,18 +31,21 @@ def camera_rays(c2w: torch.Tensor, intrinsics: torch.Tensor, width: int, height:
 def ray_aabb_intersect(origins: torch.Tensor, dirs: torch.Tensor, aabb: torch.Tensor):
     """Slab test. origins, dirs [R, 3]; aabb [2, 3] -> near, far [R] with near >= 0.
 
-    A ray that misses the box gets near == far (an empty interval), so callers need no mask.
-    Zero direction components are handled (the slab is then all-or-nothing).
+    A ray that misses the box gets near == far (an empty interval), so callers need no mask. A zero
+    direction component keeps its slab whole when the origin lies inside it, faces included, and empty
+    otherwise. Misses (NaN origins and zero directions too) get near == far == 0.
     """
-    tiny = torch.finfo(dirs.dtype).tiny
-    safe = torch.where(dirs.abs() < tiny, torch.full_like(dirs, tiny), dirs)
-    safe = torch.where((dirs.abs() < tiny) & (dirs < 0), -safe, safe)
-    inv = 1.0 / safe
-    t0 = (aabb[0].to(origins) - origins) * inv
-    t1 = (aabb[1].to(origins) - origins) * inv
-    tmin = torch.minimum(t0, t1)
-    tmax = torch.maximum(t0, t1)
+    lo, hi = aabb[0].to(origins), aabb[1].to(origins)
+    flat = dirs == 0
+    safe = torch.where(flat, torch.ones_like(dirs), dirs)
+    t0 = (lo - origins) / safe
+    t1 = (hi - origins) / safe
+    inside = (origins >= lo) & (origins <= hi)
+    inf = torch.full_like(dirs, float("inf"))
+    tmin = torch.where(flat, torch.where(inside, -inf, inf), torch.minimum(t0, t1))
+    tmax = torch.where(flat, torch.where(inside, inf, -inf), torch.maximum(t0, t1))
     near = torch.clamp(tmin.amax(-1), min=0.0)
     far = tmax.amin(-1)
-    far = torch.maximum(far, near)
-    return near, far
+    miss = ~(far >= near) | ~torch.isfinite(near) | flat.all(-1)  # also catches NaN origins
+    zero = torch.zeros_like(near)
+    return torch.where(miss, zero, near), torch.where(miss, zero, far)
