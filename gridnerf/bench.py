@@ -1,0 +1,227 @@
+"""`gridnerf bench`: run time against error — accelerated vs dense rendering, and time-to-PSNR.
+
+Protocol (../shared/BENCHMARK_PROTOCOL.md): device synchronised around every timed region, one warm-up
+view before rendering is timed, compilation and data loading reported apart from training time.
+Time-to-PSNR comes from one run evaluated at each budget (the clock is paused while evaluating).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from .data.rays import camera_rays
+from .metrics import psnr
+from .reference import render_rays_dense
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    import platform
+
+    return f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+@torch.no_grad()
+def time_render(trainer, split_name: str = "test", mode: str = "accelerated", max_views: int = 0) -> dict:
+    """Render a split with the accelerated path or the dense reference; time it after one warm-up view.
+
+    Returns psnr (mean over views), seconds (all timed views), ms_per_view, samples_per_ray,
+    rays_per_second and views.
+    """
+    split = getattr(trainer.scene, split_name)
+    n = len(split) if not max_views else min(max_views, len(split))
+    cams = split.cameras
+    field, dev = trainer.field, trainer.device
+    field.eval()
+
+    def render(i):
+        if mode == "accelerated":
+            img, out = trainer.render_view(split, i)
+            return img, out.samples_per_ray
+        o, d = camera_rays(cams.c2w[i].to(dev), cams.intrinsics[i].to(dev), cams.width, cams.height)
+        out = render_rays_dense(field, o, d, trainer.aabb, trainer.eval_step_size, trainer.background,
+                                chunk=trainer.cfg.render.chunk)
+        return out.rgb.reshape(cams.height, cams.width, 3), out.samples_per_ray
+
+    render(0)  # warm-up: kernel loading and allocator growth stay out of the timing
+    psnrs, spr = [], []
+    _sync(dev)
+    start = time.perf_counter()
+    for i in range(n):
+        img, samples = render(i)
+        psnrs.append(psnr(img, split.images[i].to(dev)))
+        spr.append(samples.mean())
+    _sync(dev)
+    seconds = time.perf_counter() - start
+    rays = n * cams.width * cams.height
+    return {"psnr": float(torch.stack(psnrs).mean()), "seconds": seconds, "ms_per_view": 1e3 * seconds / n,
+            "samples_per_ray": float(torch.stack(spr).mean()), "rays_per_second": rays / seconds, "views": n,
+            "per_view_psnr": [float(p) for p in psnrs]}
+
+
+def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress=None) -> dict:
+    """Train one run and evaluate test PSNR when its training clock reaches each budget (seconds)."""
+    from .train import Trainer
+
+    trainer = Trainer(cfg, scene)
+    # Compile every kernel once before the clock starts (reported apart, as the protocol asks).
+    _sync(trainer.device)
+    t0 = time.perf_counter()
+    warm = Trainer(cfg, scene)
+    warm.train(steps=2)
+    warm.evaluate("test", max_views=1, with_ssim=False)
+    del warm
+    _sync(trainer.device)
+    compile_seconds = time.perf_counter() - t0
+    points = []
+    for budget in budgets:
+        remaining = budget - trainer.train_seconds
+        if remaining > 0:
+            trainer.train(steps=cfg.train.steps, max_seconds=remaining)
+        result = trainer.evaluate("test", max_views=eval_views, with_ssim=False)
+        steps_per_s = trainer.global_step / max(trainer.train_seconds, 1e-9)
+        points.append({"budget": budget, "seconds": trainer.train_seconds, "steps": trainer.global_step,
+                       "psnr": result.psnr, "steps_per_second": steps_per_s,
+                       "samples_per_ray_eval": result.samples_per_ray})
+        if progress:
+            progress(points[-1])
+    return {"points": points, "compile_seconds": compile_seconds, "trainer": trainer}
+
+
+def plot(bench: dict, path: Path) -> None:
+    """PSNR against seconds: training curves (time-to-PSNR) and the two renderers' test-set times."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for name, curve in bench.get("time_to_psnr", {}).items():
+        axes[0].plot([p["seconds"] for p in curve], [p["psnr"] for p in curve], "o-", label=name)
+    axes[0].set(xlabel="training seconds", ylabel="test PSNR (dB)", title="time to PSNR")
+    for name in ("dense", "accelerated"):
+        if name in bench:
+            axes[1].plot(bench[name]["seconds"], bench[name]["psnr"], "o", markersize=9, label=name)
+    axes[1].set(xscale="log", xlabel="render seconds (test views)", ylabel="PSNR (dB)", title="render")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(f"gridnerf bench — {bench.get('card', '')}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, render_views: int,
+              eval_views: int, trainer=None, log=print, dense_views: int | None = None) -> dict:
+    """The whole benchmark; writes out/bench.json (after every stage, so a cut-off run keeps what it
+    measured) and out/bench.png, and returns the dict."""
+    out.mkdir(parents=True, exist_ok=True)
+    bench = {"date": time.strftime("%Y-%m-%d %H:%M"), "scene": scene.name}
+
+    def save():
+        (out / "bench.json").write_text(json.dumps(bench, indent=2))
+
+    curves = {}
+    if trainer is None:
+        variants = [("skipping", cfg)]
+        if cfg.occupancy.enabled and compare_dense:
+            variants.append(("no_skipping", replace(cfg, occupancy=replace(cfg.occupancy, enabled=False))))
+        for name, vcfg in variants:
+            log(f"bench: training ({name}) for budgets {budgets} s")
+            res = time_to_psnr(vcfg, scene, budgets, eval_views, progress=lambda p: log(f"  {name}: {p}"))
+            curves[name] = res["points"]
+            bench[f"compile_seconds_{name}"] = res["compile_seconds"]
+            bench["time_to_psnr"] = curves
+            save()
+            if name == "skipping":
+                trainer = res["trainer"]
+        bench["time_to_psnr"] = curves
+    bench["device"] = str(trainer.device)
+    bench["card"] = device_name(trainer.device)
+    bench["steps"] = trainer.global_step
+    bench["train_seconds"] = trainer.train_seconds
+    log("bench: rendering test views (accelerated)")
+    bench["accelerated"] = time_render(trainer, "test", "accelerated", render_views)
+    save()
+    if trainer.estimator is not None and hasattr(trainer.estimator, "occupied_fraction"):
+        bench["occupied_fraction"] = float(trainer.estimator.occupied_fraction())
+    if compare_dense:
+        log("bench: rendering test views (dense reference)")
+        bench["dense"] = time_render(trainer, "test", "dense", render_views if dense_views is None else dense_views)
+        acc, dense = bench["accelerated"], bench["dense"]
+        bench["speedup"] = dense["ms_per_view"] / acc["ms_per_view"]
+        k = dense["views"]  # PSNR loss on the views both renderers drew
+        bench["psnr_loss"] = (sum(dense["per_view_psnr"][:k]) - sum(acc["per_view_psnr"][:k])) / k
+        bench["skipped_fraction"] = 1.0 - acc["samples_per_ray"] / max(dense["samples_per_ray"], 1e-9)
+    save()
+    plot(bench, out / "bench.png")
+    return bench
+
+
+def register(subparsers) -> None:
+    """`gridnerf bench`: hooked into gridnerf.cli through its PLUGINS list."""
+    p = subparsers.add_parser("bench", help="run time against error: accelerated vs dense, time-to-PSNR")
+    p.add_argument("--compare-dense", action="store_true",
+                   help="also render with the dense reference and train a run without skipping")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--data", metavar="PATH", help="dataset folder (Blender or instant-ngp transforms)")
+    src.add_argument("--scene", metavar="NAME", help="built-in procedural scene")
+    src.add_argument("--run", metavar="RUN", help="benchmark an existing run instead of training")
+    p.add_argument("--config", metavar="PRESET", help="preset name or TOML path (default: default)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None)
+    p.add_argument("--budgets", default="10,30,60,120", help="training budgets in seconds (comma separated)")
+    p.add_argument("--render-views", type=int, default=0, help="test views to render (0 = all)")
+    p.add_argument("--eval-views", type=int, default=0, help="test views for time-to-PSNR points (0 = all)")
+    p.add_argument("--dense-views", type=int, default=None,
+                   help="test views for the (slow) dense reference (default: --render-views)")
+    p.add_argument("--out", required=True, metavar="DIR", help="where bench.json and bench.png go")
+    p.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args) -> int:
+    from .cli import _scene_extra, load_run
+    from .configfile import resolve_config, validate
+    from .errors import ConfigError
+
+    try:
+        budgets = sorted(float(b) for b in args.budgets.split(","))
+    except ValueError:
+        raise ConfigError(f"--budgets {args.budgets!r}: expected seconds separated by commas") from None
+    if not budgets or budgets[0] <= 0:
+        raise ConfigError("--budgets: every budget must be > 0 seconds")
+    out = Path(args.out)
+    if args.run:
+        from .rundir import RunDir
+
+        trainer = load_run(RunDir(args.run), args.device)
+        cfg, scene = trainer.cfg, trainer.scene
+    else:
+        sets = list(args.set) + ([f"train.device={args.device}"] if args.device else [])
+        cfg = resolve_config(args.config, sets, _scene_extra(args))
+        validate(cfg)
+        from .train import resolve_device, scene_from_config
+
+        scene = scene_from_config(cfg, resolve_device(cfg.train.device))
+        trainer = None
+    bench = run_bench(cfg, scene, out, budgets, args.compare_dense, args.render_views, args.eval_views, trainer,
+                      dense_views=args.dense_views)
+    acc = bench["accelerated"]
+    print(f"bench ({bench['card']}): accelerated {acc['psnr']:.2f} dB, {acc['ms_per_view']:.1f} ms/view, "
+          f"{acc['samples_per_ray']:.1f} samples/ray", end="")
+    if "dense" in bench:
+        print(f"; dense {bench['dense']['psnr']:.2f} dB, {bench['dense']['ms_per_view']:.1f} ms/view; "
+              f"speedup {bench['speedup']:.1f}x, skipped {100 * bench['skipped_fraction']:.1f}% of samples", end="")
+    print(f" -> {out / 'bench.json'}")
+    return 0
