@@ -67,9 +67,31 @@ class TrainConfig:
 
 
 @dataclass
+class VisibilityConfig:
+    """NeRV-style visibility head, distilled from the density grid (gridnerf/visibility.py)."""
+    enabled: bool = False            # joint distillation during training
+    weight: float = 20.0             # loss weight (NeRV: 20); the head has its own optimiser, targets are stop-gradient
+    warmup_steps: int = 500          # start distilling after this many field steps
+    every: int = 1                   # distillation steps once every this many field steps
+    resolution: int = 32             # head latent grid (per axis)
+    feat_dim: int = 8
+    hidden: int = 64
+    layers: int = 3
+    dir_freqs: int = 4
+    pos_freqs: int = 2
+    lr: float = 5e-3
+    lr_grid: float = 0.05
+    batch: int = 8192                # (x, w) pairs per distillation step
+    uniform_fraction: float = 0.25   # share of points uniform in occupied cells (rest: near camera-ray surfaces)
+    grid_resolution: int = 0         # density vertex grid to march (0 = the field's resolution)
+    refresh_every: int = 64          # re-sample the density grid every this many distillation steps
+
+
+@dataclass
 class Config:
     scene: SceneConfig = dataclasses.field(default_factory=SceneConfig)
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
     render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
     occupancy: OccupancyConfig = dataclasses.field(default_factory=OccupancyConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    visibility: VisibilityConfig = dataclasses.field(default_factory=VisibilityConfig)

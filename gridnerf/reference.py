@@ -9,7 +9,7 @@ import math
 
 import torch
 
-from .data.rays import ray_aabb_intersect
+from .data.rays import ray_aabb_intersect, unit_directions
 from .kernels.composite import TAU_MAX
 from .types import RenderOutput
 
@@ -36,13 +36,14 @@ def composite_torch(sigma, rgb, t_start, t_end, ray_indices, n_rays, background=
     """
     ray_indices = ray_indices.long()
     tau = sanitize_optical_depth(sigma, t_end - t_start)
-    # Exclusive optical depth per ray: a global cumsum minus the ray's start value, in float64 so the
-    # subtraction keeps float32 accuracy however many rays precede this one.
-    tau64 = tau.double()
-    csum = torch.cumsum(tau64, 0)
+    # Exclusive optical depth per ray, summed within each ray on a padded [rays, longest ray] layout so
+    # no ray's accuracy depends on what precedes it in the batch (the twin may sync; it is the oracle).
     offsets = segment_offsets(ray_indices, n_rays)
-    start_value = torch.cat([csum.new_zeros(1), csum])[offsets[:-1]]
-    tau_before = torch.clamp((csum - tau64) - start_value[ray_indices], min=0.0).to(tau.dtype)
+    pos = torch.arange(tau.shape[0], device=tau.device) - offsets[:-1][ray_indices]
+    longest = int((offsets[1:] - offsets[:-1]).max()) if n_rays > 0 and tau.shape[0] > 0 else 0
+    tau64 = tau.double()  # float64 sums: the twin must be at least as exact as the compensated kernel
+    padded = tau64.new_zeros(n_rays, longest + 1).index_put((ray_indices, pos + 1), tau64)
+    tau_before = torch.cumsum(padded, 1)[ray_indices, pos].to(tau.dtype)
     trans = torch.exp(-tau_before)
     weights = trans * (-torch.expm1(-tau))
     out_rgb = torch.zeros(n_rays, 3, dtype=rgb.dtype, device=rgb.device)
@@ -58,9 +59,10 @@ def composite_torch(sigma, rgb, t_start, t_end, ray_indices, n_rays, background=
 
 def trilinear_torch(grid: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
     """Twin of `gridnerf.ops.trilinear`: grid [X, Y, Z, F], coords [N, 3] in voxel units
-    (0 .. X-1 along x, clamped into the grid) -> features [N, F]."""
+    (0 .. X-1 along x, clamped into the grid; NaN reads as 0) -> features [N, F]."""
     res = torch.tensor(grid.shape[:3], device=coords.device, dtype=coords.dtype)
-    c = torch.minimum(torch.clamp(coords, min=0.0), res - 1)
+    # NaN coordinates read the grid's low face, as the kernel's min/max clamp does.
+    c = torch.minimum(torch.clamp(torch.nan_to_num(coords, nan=0.0), min=0.0), res - 1)
     base = torch.minimum(torch.floor(c), torch.clamp(res - 2, min=0)).long()
     frac = c - base.to(c.dtype)
     out = 0
@@ -80,18 +82,25 @@ def trilinear_torch(grid: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
 def uniform_samples(rays_o, rays_d, aabb, step: float):
     """Dense fixed-step samples across the box: packed (ray_indices, t_start, t_end), sorted by ray.
 
-    Every ray gets the same number of slots, ceil(box diagonal / step); slots past the ray's exit get
-    zero length so they contribute nothing. Shapes: [R*K].
+    Samples lie on one grid of t shared by every box, [k * step, (k + 1) * step] for each k whose midpoint
+    falls in the ray's box interval [near, far): the rule of the occupancy march (kernels/march.py), whose
+    samples are therefore a subset of these, bit for bit. Every ray gets the same number of slots,
+    ceil(longest interval / step) + 3 (one host sync); slots outside the interval get t_start = t_end = 0,
+    so they contribute nothing. Shapes: [R*K].
     """
     near, far = ray_aabb_intersect(rays_o, rays_d, aabb)
-    diag = float(torch.linalg.norm(aabb[1] - aabb[0]))
-    k = max(1, math.ceil(diag / step))
+    longest = float((far - near).max()) if rays_o.shape[0] else 0.0
+    k = max(1, math.ceil(longest / step)) + 3
     n = rays_o.shape[0]
-    steps = torch.arange(k, device=rays_o.device, dtype=rays_o.dtype)
-    t0 = near[:, None] + steps[None, :] * step
-    t1 = t0 + step
-    t0 = torch.minimum(t0, far[:, None])
-    t1 = torch.minimum(t1, far[:, None])
+    first = torch.clamp(torch.ceil(near / step - 0.5) - 1, min=0.0)
+    idx = first[:, None] + torch.arange(k, device=rays_o.device, dtype=rays_o.dtype)[None, :]
+    t0 = idx * step
+    t1 = (idx + 1) * step
+    mid = 0.5 * (t0 + t1)
+    live = (mid >= near[:, None]) & (mid < far[:, None])
+    # Dead slots sit at t = 0: a ray missing the box far away may have near = far = inf.
+    t0 = torch.where(live, t0, 0.0)
+    t1 = torch.where(live, t1, 0.0)
     ray_indices = torch.arange(n, device=rays_o.device).repeat_interleave(k)
     return ray_indices, t0.reshape(-1), t1.reshape(-1)
 
@@ -100,9 +109,10 @@ def render_rays_dense(field, rays_o, rays_d, aabb, step: float, background=None,
     """The oracle renderer: march every ray across the whole box at a fixed step, no skipping.
 
     field: anything with query(x [N,3], d [N,3]) -> (sigma [N], rgb [N,3]);
-    rays_o, rays_d: [R, 3] (d unit length); aabb: [2, 3]; background: None, [3] or [R, 3].
-    Runs in the dtype of rays_o (float64 for the strictest checks).
+    rays_o, rays_d: [R, 3] (d normalised here, as render_rays does); aabb: [2, 3]; background: None,
+    [3] or [R, 3]. Runs in the dtype of rays_o (float64 for the strictest checks).
     """
+    rays_d = unit_directions(rays_d)
     outs = []
     for s in range(0, rays_o.shape[0], chunk):
         o, d = rays_o[s:s + chunk], rays_d[s:s + chunk]
@@ -118,3 +128,5 @@ def render_rays_dense(field, rays_o, rays_d, aabb, step: float, background=None,
         spr = torch.zeros(o.shape[0], dtype=o.dtype, device=o.device).index_add(0, ray_idx, live)
         outs.append(RenderOutput(c, a, dep, spr))
     return RenderOutput.cat(outs)
+from .twins_visibility import *  # noqa: F401,F403,E402
+from .twins_occupancy import *  # noqa: F401,F403,E402

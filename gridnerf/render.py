@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import torch
 
+from .data.rays import unit_directions
 from .ops import composite
 from .reference import uniform_samples
 from .types import RenderOutput
@@ -10,12 +11,15 @@ from .types import RenderOutput
 
 def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.Tensor, step: float,
                 background=None, estimator=None, chunk: int | None = None) -> RenderOutput:
-    """Render rays [R, 3] (unit directions) through `field` (query(x, d) -> sigma, rgb).
+    """Render rays [R, 3] through `field` (query(x, d) -> sigma, rgb); directions are normalised first.
 
     With `estimator=None` every ray is marched uniformly across the box at `step` (the same samples as
-    the dense reference); an occupancy estimator, when given, supplies skipping samples instead.
+    the dense reference); an estimator (gridnerf.occupancy.OccupancyGrid) supplies a subset of them instead:
+    `estimator.sample(field, rays_o, rays_d, step)` -> packed (ray_indices, t_start, t_end) sorted by ray,
+    possibly padded with samples of a dummy ray index R.
     `chunk` splits large batches (evaluation); training passes None.
     """
+    rays_d = unit_directions(rays_d)
     if chunk is not None and rays_o.shape[0] > chunk:
         bgs = [background if background is None or background.dim() == 1 else background[s:s + chunk]
                for s in range(0, rays_o.shape[0], chunk)]
@@ -23,14 +27,23 @@ def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.T
             render_rays(field, rays_o[s:s + chunk], rays_d[s:s + chunk], aabb, step, bg, estimator)
             for s, bg in zip(range(0, rays_o.shape[0], chunk), bgs)])
     n = rays_o.shape[0]
+    rows = n
     if estimator is None:
         ray_idx, t0, t1 = uniform_samples(rays_o, rays_d, aabb, step)
     else:
         ray_idx, t0, t1 = estimator.sample(field, rays_o, rays_d, step)
+        # A fixed-size (training) buffer ends in padding owned by a dummy ray n: render n + 1 rays and drop
+        # the last, so the padding gets defined (zero) gradients and no host sync is needed to cut it off.
+        rows = n + 1
+        rays_o = torch.cat([rays_o, rays_o.new_zeros(1, 3)])
+        rays_d = torch.cat([rays_d, rays_d.new_zeros(1, 3)])
+        if background is not None and background.dim() == 2:
+            background = torch.cat([background, background.new_zeros(1, 3)])
+    idx = ray_idx.long()
     mid = 0.5 * (t0 + t1)
-    x = rays_o[ray_idx] + mid[:, None] * rays_d[ray_idx]
-    sigma, rgb = field.query(x, rays_d[ray_idx])
-    out_rgb, opacity, depth = composite(sigma, rgb, t0, t1, ray_idx, n, background)
+    x = rays_o[idx] + mid[:, None] * rays_d[idx]
+    sigma, rgb = field.query(x, rays_d[idx])
+    out_rgb, opacity, depth = composite(sigma, rgb, t0, t1, idx, rows, background)
     live = (t1 > t0).to(rays_o.dtype)
-    spr = torch.zeros(n, dtype=rays_o.dtype, device=rays_o.device).index_add(0, ray_idx, live)
-    return RenderOutput(out_rgb, opacity, depth, spr)
+    spr = torch.zeros(rows, dtype=rays_o.dtype, device=rays_o.device).index_add(0, idx, live)
+    return RenderOutput(out_rgb[:n], opacity[:n], depth[:n], spr[:n])

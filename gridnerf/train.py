@@ -8,11 +8,13 @@ from dataclasses import dataclass
 import torch
 
 from .config import Config
+from .errors import GridNerfError
 
 from .data.rays import camera_rays, pixel_rays
 from .data.types import SceneData, Split
 from .field import VoxelField, default_step
 from .metrics import psnr, ssim
+from .occupancy import OccupancyGrid, SampleBudget
 from .render import render_rays
 
 
@@ -70,9 +72,16 @@ class Trainer:
         rc = cfg.render
         self.eval_step_size = default_step(self.aabb, rc.step_divisions)
         self.train_step_size = default_step(self.aabb, rc.train_step_divisions or rc.step_divisions)
-        self.estimator = None
+        self.estimator = self.budget = None
+        if cfg.occupancy.enabled:
+            self.estimator = OccupancyGrid.from_config(cfg.occupancy, self.aabb, self.eval_step_size,
+                                                       rc.early_stop_eps, cfg.train.seed).to(self.device)
+            self.estimator.mark_invisible(self.c2w, self.intrinsics, self.width, self.height)
+            self.budget = SampleBudget(cfg.occupancy.max_samples, cfg.train.batch_rays)
         self.global_step = 0
         self.train_seconds = 0.0
+        self.non_finite_steps = torch.zeros((), device=self.device)
+        self.first_non_finite_step = torch.full((), -1.0, device=self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.train.seed)
         self._build_optimizer()
 
@@ -95,7 +104,7 @@ class Trainer:
         self.optimizer = torch.optim.Adam([
             {"params": [self.field.grid], "lr": tc.lr_grid, "name": "grid"},
             {"params": mlp, "lr": tc.lr_mlp, "name": "mlp"},
-        ], betas=(0.9, 0.99), eps=1e-15)
+        ], betas=(0.9, 0.99), eps=1e-15, fused=True)
         if state is not None:
             self.optimizer.load_state_dict(state)
         self._apply_lr()
@@ -137,15 +146,54 @@ class Trainer:
     def step(self) -> torch.Tensor:
         self._maybe_upsample()
         self.field.train()
-        o, d, target = self.sample_batch(self.cfg.train.batch_rays)
+        n_rays = self.cfg.train.batch_rays
+        if self.estimator is not None:
+            if self.estimator.update(self.global_step, self.field.density):  # every update_every steps
+                self.after_occupancy_update()
+            n_rays, self.estimator.capacity = self.budget.plan()  # from an earlier step's demand: no sync
+        o, d, target = self.sample_batch(n_rays)
         out = render_rays(self.field, o, d, self.aabb, self.train_step_size, self.background, self.estimator)
+        if self.budget is not None:
+            self.budget.record(self.estimator.demand, n_rays)
         loss = torch.mean((out.rgb - target) ** 2)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        self.reduce_gradients()
+        self._guard_non_finite(loss)
         self.optimizer.step()
         self.global_step += 1
         self._apply_lr()
         return loss.detach()
+
+    def _guard_non_finite(self, loss: torch.Tensor) -> None:
+        """Skip the update on device when the loss or any gradient is not finite (fused Adam reads
+        `found_inf`, as under GradScaler), and count such steps; check_health() reads the count."""
+        grads = [p.grad for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
+        found = (~torch.isfinite(loss)).float().reshape(())
+        torch._amp_foreach_non_finite_check_and_unscale_(grads, found, torch.ones((), device=loss.device))
+        self.optimizer.found_inf = found
+        self.non_finite_steps += found
+        self.first_non_finite_step = torch.where((found > 0) & (self.first_non_finite_step < 0),
+                                                 torch.full_like(self.first_non_finite_step, self.global_step),
+                                                 self.first_non_finite_step)
+
+    def check_health(self, max_non_finite: int = 100):
+        """Read the non-finite counters (a host sync: call it at log intervals, not every step).
+
+        Returns (count, first step) of skipped steps so far; raises GridNerfError once more than
+        `max_non_finite` steps were skipped, as the run has then diverged.
+        """
+        count, first = int(self.non_finite_steps), int(self.first_non_finite_step)
+        if count > max_non_finite:
+            raise GridNerfError(f"training diverged: {count} steps had a non-finite loss or gradient "
+                                f"(first at step {first}); the last checkpoint is intact")
+        return count, first
+
+    def reduce_gradients(self) -> None:
+        """Hook between backward and the optimiser step (data-parallel training all-reduces here)."""
+
+    def after_occupancy_update(self) -> None:
+        """Hook after the occupancy grid changed (data-parallel training max-reduces it here)."""
 
     def train(self, steps: int | None = None, max_seconds: float | None = None, callback=None):
         """Run steps until `steps` (total) or `max_seconds` of this call; callback(trainer, loss) each step."""

@@ -1,0 +1,432 @@
+"""Occupancy grid: a decayed-max density grid with a multi-level bitfield, and the skipping march.
+
+Functional core (Warp kernels, twins in gridnerf/twins_occupancy.py): `scatter_max`, `decayed_max`,
+`pack_bits`, `coarsen_bits`, `build_bitfield`, `march`. On top sits `OccupancyGrid`, an nn.Module (buffers,
+so `.to(device)` and state dicts work) that reaches the user's network only through callbacks, as
+nerfacc's OccGridEstimator does, and `SampleBudget`, the adaptive ray count for a fixed sample buffer.
+Nothing in `OccupancyGrid.update` or in `sample` with grad enabled reads a device value on the host.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import warp as wp
+from torch import nn
+
+from .data.rays import ray_aabb_intersect
+from .kernels import march as march_kernels
+from .kernels import occupancy as occ_kernels
+from .ops import _alloc, launch
+from .reference import sanitize_optical_depth, segment_offsets
+from .twins_occupancy import unpack_bits_torch
+
+UNSEEN = -1.0  # density of a cell no training camera sees: never updated, never occupied
+_EVAL_CHUNK = 1 << 18  # points per density_fn call in update()
+
+
+def level_table(resolution, n_levels: int):
+    """Rows (res_x, res_y, res_z, byte offset) of every level, finest first, and the total byte count."""
+    rows, offset = [], 0
+    for level in range(n_levels):
+        r = tuple(-(-int(s) // 2 ** level) for s in resolution)
+        rows.append((*r, offset))
+        offset += -(-(r[0] * r[1] * r[2]) // 8)
+    return rows, offset
+
+
+def _scalar(value: float, dtype: torch.dtype):
+    return wp.float64(value) if dtype == torch.float64 else wp.float32(value)
+
+
+def scatter_max(indices: torch.Tensor, values: torch.Tensor, n_cells: int) -> torch.Tensor:
+    """Per-cell maximum of sampled values: indices [N] int32, values [N] float32 -> fresh [n_cells] float32,
+    -1 where no sample fell."""
+    fresh = torch.full((n_cells,), -1.0, dtype=torch.float32, device=values.device)
+    if indices.shape[0]:
+        launch(occ_kernels.scatter_max, indices.shape[0], [indices.int().contiguous(), values.float().contiguous()],
+               [fresh], values.device)
+    return fresh
+
+
+def decayed_max(density: torch.Tensor, fresh: torch.Tensor, decay: float) -> torch.Tensor:
+    """[C] float32: max(density * decay, fresh) where density >= 0 (seen) and fresh >= 0 (sampled), else density."""
+    out = _alloc(density.shape, density)
+    if density.shape[0]:
+        launch(occ_kernels.decayed_max, density.shape[0], [density.contiguous(), fresh.contiguous(), float(decay)],
+               [out], density.device)
+    return out
+
+
+def pack_bits(density: torch.Tensor, threshold: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """density [C] float32, threshold [1] float32 (device) -> bitfield [ceil(C / 8)] uint8 (bit set where
+    density > threshold). `out` may be a view into a larger bitfield."""
+    density = density.reshape(-1).contiguous()
+    n = density.shape[0]
+    out = _alloc((-(-n // 8),), density, torch.uint8) if out is None else out
+    if out.shape[0]:
+        launch(occ_kernels.pack_bits, out.shape[0], [density, threshold.float().contiguous(), n], [out],
+               density.device)
+    return out
+
+
+def coarsen_bits(fine: torch.Tensor, fine_res, out: torch.Tensor | None = None) -> torch.Tensor:
+    """A level's bitfield for cells [rx, ry, rz] -> the next coarser level (ceil(r / 2) per axis), a coarse cell
+    occupied if any child is. `out` may be a view into a larger bitfield."""
+    fx, fy, fz = (int(r) for r in fine_res)
+    cx, cy, cz = -(-fx // 2), -(-fy // 2), -(-fz // 2)
+    out = _alloc((-(-(cx * cy * cz) // 8),), fine) if out is None else out
+    if out.shape[0]:
+        launch(occ_kernels.coarsen_bits, out.shape[0], [fine.contiguous(), fx, fy, fz, cx, cy, cz], [out], fine.device)
+    return out
+
+
+def build_bitfield(density: torch.Tensor, threshold: torch.Tensor, n_levels: int) -> torch.Tensor:
+    """density [X, Y, Z], threshold [1] -> every level's bitfield, concatenated (finest first) [bytes] uint8."""
+    rows, total = level_table(density.shape, n_levels)
+    bits = _alloc((total,), density, torch.uint8)
+    ends = [row[3] for row in rows[1:]] + [total]
+    pack_bits(density, threshold, bits[rows[0][3]:ends[0]])
+    for level in range(1, n_levels):
+        coarsen_bits(bits[rows[level - 1][3]:ends[level - 1]], rows[level - 1][:3], bits[rows[level][3]:ends[level]])
+    return bits
+
+
+def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | None = None):
+    """Skipping march through the occupancy bitfield (one Warp thread per ray, count then write pass).
+
+    rays_o, rays_d: [R, 3] (float32 or float64); aabb: [2, 3] grid box; bitfield: [bytes] uint8 of every
+    level; levels: [L, 4] int32 device table (see `level_table`). Samples are [k*step, (k+1)*step] with the
+    midpoint in the box and in an occupied cell (kernels/march.py), sorted by ray.
+    Returns (ray_indices [S] int32, t_start [S], t_end [S], demand [] int64 = samples before truncation).
+    capacity None: S is the exact total (one host sync). capacity int: S = capacity and no host sync; samples
+    past it are dropped and unused slots get ray index R (a dummy ray) and t_start = t_end = 0.
+    """
+    n, dev, dt = rays_o.shape[0], rays_o.device, rays_o.dtype
+    rays_o = rays_o.contiguous()
+    rays_d = rays_d.to(dt).contiguous()
+    aabb = aabb.to(dt).contiguous()
+    head = [rays_o, rays_d, aabb, bitfield.contiguous(), levels, levels.shape[0], _scalar(step, dt)]
+    counts = _alloc((n,), rays_o, torch.int32)
+    if n:
+        launch(march_kernels.march_count, n, head, [counts], dev)
+    csum = torch.cumsum(counts, 0, dtype=torch.int64)
+    demand = csum[-1] if n else torch.zeros((), dtype=torch.int64, device=dev)
+    if capacity is None:
+        capacity = int(demand)
+        ray_indices = _alloc((capacity,), rays_o, torch.int32)
+        t_start = _alloc((capacity,), rays_o)
+        t_end = _alloc((capacity,), rays_o)
+    else:
+        ray_indices = torch.full((capacity,), n, dtype=torch.int32, device=dev)
+        t_start = torch.zeros(capacity, dtype=dt, device=dev)
+        t_end = torch.zeros(capacity, dtype=dt, device=dev)
+    offsets = torch.clamp(csum - counts, max=capacity).to(torch.int32)
+    if n:
+        launch(march_kernels.march_write, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
+    return ray_indices, t_start, t_end, demand
+
+
+def transmittance_before(sigma, t_start, t_end, ray_indices, n_rays: int) -> torch.Tensor:
+    """Transmittance [S] in front of each packed sample (exclusive per ray), by the composite's tau rule."""
+    tau = sanitize_optical_depth(sigma, t_end - t_start).double()
+    csum = torch.cumsum(tau, 0)
+    start = torch.cat([csum.new_zeros(1), csum])[segment_offsets(ray_indices, n_rays)[:-1]]
+    return torch.exp(-torch.clamp(csum - tau - start[ray_indices.long()], min=0.0))
+
+
+def _as_res(resolution) -> tuple[int, int, int]:
+    return (int(resolution),) * 3 if isinstance(resolution, int) else tuple(int(r) for r in resolution)
+
+
+class OccupancyGrid(nn.Module):
+    """Occupancy estimator over a box (nerfacc's OccGridEstimator pattern, instant-ngp's rules).
+
+    Buffers: `density` [X, Y, Z] float32, the decayed maximum of sigma at jittered points per cell (UNSEEN for
+    cells no camera sees); `bitfield` [bytes] uint8, cells with density > `threshold` [1] = min(mean density,
+    tau / step) (so sigma * step is tested against min(mean, tau)) and `n_levels - 1` coarser any-child levels;
+    `aabb` [2, 3] the grid box (tightened by `tighten`), `scene_aabb` the box it started from; `n_updates`.
+    Until warm-up ends every seen cell counts as occupied.
+
+    sample() with grad enabled (training) fills a fixed buffer of `capacity` slots with no host sync;
+    without grad (rendering) it returns exactly the samples, minus those behind transmittance < early_stop_eps.
+    """
+
+    def __init__(self, aabb: torch.Tensor, resolution=128, levels: int = 4, step: float | None = None,
+                 update_every: int = 16, warmup_steps: int = 256, decay: float = 0.95, threshold: float = 0.01,
+                 tighten_box: bool = False, max_samples: int = 1 << 18, early_stop_eps: float = 1e-4,
+                 seed: int = 0):
+        super().__init__()
+        aabb = aabb.detach().float().clone()
+        res = _as_res(resolution)
+        self.step = step if step is not None else math.sqrt(3.0) * float((aabb[1] - aabb[0]).max()) / 1024
+        self.n_levels = max(1, min(int(levels), 1 + int(math.log2(max(res)))))
+        self.update_every = update_every
+        self.warmup_steps = warmup_steps
+        self.decay = decay
+        self.tau = threshold
+        self.tighten_box = tighten_box
+        self.max_samples = max_samples
+        self.early_stop_eps = early_stop_eps
+        self.seed = seed
+        self.register_buffer("scene_aabb", aabb)
+        self.register_buffer("aabb", aabb.clone())
+        dev = aabb.device  # build on the box's device: the GPU machine's Warp has no CPU device
+        self.register_buffer("density", torch.zeros(res, device=dev))
+        self.register_buffer("threshold", torch.zeros(1, device=dev))
+        self.register_buffer("n_updates", torch.zeros((), dtype=torch.int64, device=dev))
+        self.register_buffer("bitfield", torch.zeros(0, dtype=torch.uint8, device=dev))
+        self.register_buffer("levels", torch.zeros(0, 4, dtype=torch.int32, device=dev), persistent=False)
+        self._set_occupied(torch.ones(res, dtype=torch.bool, device=dev))
+        self._generators: dict[str, torch.Generator] = {}
+        self._tightened = False
+        self.capacity = max_samples
+        self.demand = torch.zeros((), dtype=torch.int64, device=dev)
+        self.reset_stats()
+
+    @classmethod
+    def from_config(cls, cfg, aabb: torch.Tensor, step: float, early_stop_eps: float = 1e-4, seed: int = 0):
+        """From an OccupancyConfig; `step` is the marching step the threshold refers to."""
+        return cls(aabb, cfg.resolution, cfg.levels, step, cfg.update_every, cfg.warmup_steps, cfg.decay,
+                   cfg.threshold, cfg.tighten_box, cfg.max_samples, early_stop_eps, seed)
+
+    @property
+    def resolution(self) -> tuple[int, int, int]:
+        return tuple(self.density.shape)
+
+    def cell_size(self) -> torch.Tensor:
+        """[3] side lengths of a level-0 cell."""
+        return (self.aabb[1] - self.aabb[0]) / torch.tensor(self.resolution, device=self.aabb.device)
+
+    def occupied(self, level: int = 0) -> torch.Tensor:
+        """Occupancy of one level as a bool grid [rx, ry, rz]."""
+        rx, ry, rz, offset = self.levels[level].tolist()
+        return unpack_bits_torch(self.bitfield[offset:], rx * ry * rz).reshape(rx, ry, rz)
+
+    def occupied_fraction(self) -> float:
+        """Fraction of level-0 cells marked occupied (host sync)."""
+        return float(self.occupied(0).float().mean())
+
+    # -- upkeep -------------------------------------------------------------------------------------------
+
+    def _set_levels(self):
+        rows, _ = level_table(self.resolution, self.n_levels)
+        self.levels = torch.tensor(rows, dtype=torch.int32, device=self.density.device)
+
+    def _set_occupied(self, occupied: torch.Tensor):
+        """Level table and bitfield (all levels) from a bool grid [X, Y, Z] of the density's shape."""
+        self._set_levels()
+        self.bitfield = build_bitfield(occupied.float(), torch.full((1,), 0.5, device=occupied.device),
+                                       self.n_levels)
+
+    def _generator(self, device: torch.device) -> torch.Generator:
+        key = str(device)
+        if key not in self._generators:
+            self._generators[key] = torch.Generator(device=device).manual_seed(self.seed)
+        return self._generators[key]
+
+    def _cell_points(self, cells: torch.Tensor, jitter: torch.Tensor | None) -> torch.Tensor:
+        """World points [N, 3] in cells [N] (linear index): the centre, or centre + jitter in [-0.5, 0.5)."""
+        _, ry, rz = self.resolution
+        c = cells.long()
+        ijk = torch.stack([c // (ry * rz), (c // rz) % ry, c % rz], -1).float() + 0.5
+        if jitter is not None:
+            ijk = ijk + jitter
+        return self.aabb[0] + ijk * self.cell_size()
+
+    def _occupied_cells(self, m: int, gen: torch.Generator) -> torch.Tensor:
+        """m cells [m] int32, sync-free: every occupied cell if at most m are (else a random cyclic window of
+        them), the remaining slots random cells."""
+        n = self.density.numel()
+        dev = self.density.device
+        occ = self.density.reshape(-1) > self.threshold
+        rank = torch.cumsum(occ, 0) - 1
+        count = torch.clamp(rank[-1:] + 1, min=1)
+        shift = torch.randint(n, (1,), device=dev, generator=gen)
+        slot = torch.remainder(rank + shift, count)
+        slot = torch.where(occ & (slot < m), slot, torch.full_like(slot, m))
+        out = torch.randint(n, (m + 1,), device=dev, generator=gen, dtype=torch.int32)
+        out.scatter_(0, slot, torch.arange(n, device=dev, dtype=torch.int32))  # duplicates only in dump slot m
+        return out[:m]
+
+    @torch.no_grad()
+    def update(self, step: int, density_fn) -> bool:
+        """Refresh the grid if `step` is a multiple of update_every; density_fn(x [N, 3]) -> sigma [N].
+
+        Warm-up (step < warmup_steps) evaluates every cell and keeps every seen cell occupied; later a
+        random quarter of the cells plus the occupied ones (up to another quarter) are evaluated and cells
+        at or under `threshold` are skipped. After warm-up the box is tightened once if tighten_box.
+        Returns whether it updated. No host sync (tightening aside, which happens once).
+        """
+        if step % self.update_every:
+            return False
+        n = self.density.numel()
+        dev = self.density.device
+        gen = self._generator(dev)
+        warm = step < self.warmup_steps
+        if warm:
+            cells = torch.arange(n, device=dev, dtype=torch.int32)
+        else:
+            cells = torch.cat([torch.randint(n, (n // 4,), device=dev, generator=gen, dtype=torch.int32),
+                               self._occupied_cells(n // 4, gen)])
+        jitter = torch.rand(cells.shape[0], 3, device=dev, generator=gen) - 0.5
+        x = self._cell_points(cells, jitter)
+        sigma = torch.cat([density_fn(x[s:s + _EVAL_CHUNK]).reshape(-1).float() for s in range(0, x.shape[0], _EVAL_CHUNK)])
+        sigma = torch.nan_to_num(sigma, nan=0.0, posinf=torch.finfo(torch.float32).max).clamp(min=0.0)
+        fresh = scatter_max(cells, sigma, n)
+        self.density = decayed_max(self.density.reshape(-1), fresh, self.decay).reshape(self.resolution)
+        seen = self.density >= 0
+        mean = self.density.clamp(min=0.0).sum() / seen.sum().clamp(min=1)
+        self.threshold = torch.clamp(mean, max=self.tau / self.step).reshape(1)
+        # During warm-up nothing is skipped yet: a young field's density says little, and a voxel grid only
+        # learns where rays sample, so skipping early would freeze empty-looking cells that hold matter.
+        marching = torch.full_like(self.threshold, UNSEEN / 2) if warm else self.threshold
+        self.bitfield = build_bitfield(self.density, marching, self.n_levels)
+        self.n_updates += 1
+        if self.tighten_box and not warm and not self._tightened:
+            self.tighten()
+        return True
+
+    @torch.no_grad()
+    def mark_invisible(self, c2w: torch.Tensor, intrinsics: torch.Tensor, width: int, height: int,
+                       near: float = 0.0) -> None:
+        """Mark UNSEEN every cell that no camera sees: c2w [N, 4, 4] (OpenGL), intrinsics [N, 4] (fx, fy, cx, cy).
+
+        A cell counts as seen if its bounding sphere reaches into some camera's image, in front of `near`.
+        """
+        cells = torch.arange(self.density.numel(), device=self.density.device)
+        centres = self._cell_points(cells, None)
+        radius = 0.5 * float(torch.linalg.norm(self.cell_size()))
+        seen = torch.zeros(cells.shape[0], dtype=torch.bool, device=cells.device)
+        c2w = c2w.to(centres)
+        intrinsics = intrinsics.to(centres)
+        for i in range(c2w.shape[0]):
+            p = (centres - c2w[i, :3, 3]) @ c2w[i, :3, :3]  # camera frame: x right, y up, looking down -z
+            depth = -p[:, 2]
+            inv = 1.0 / torch.clamp(depth, min=1e-6)
+            fx, fy, cx, cy = intrinsics[i].unbind()
+            u = fx * p[:, 0] * inv + cx
+            v = -fy * p[:, 1] * inv + cy
+            mu, mv = fx * radius * inv, fy * radius * inv
+            seen |= (depth > near - radius) & (u > -mu) & (u < width + mu) & (v > -mv) & (v < height + mv)
+        seen = seen.reshape(self.resolution)
+        self.density = torch.where(seen, self.density, torch.full_like(self.density, UNSEEN))
+        self._set_occupied(self.occupied() & seen)
+
+    @torch.no_grad()
+    def tighten(self) -> torch.Tensor:
+        """Crop the grid to the occupied cells plus a one-cell margin (whole cells, so every kept cell keeps
+        its value and bits); returns the new box [2, 3]. No-op without occupied cells. Host sync."""
+        occ = self.occupied(0)
+        self._tightened = True
+        if not bool(occ.any()):
+            return self.aabb
+        idx = occ.nonzero()
+        res = torch.tensor(self.resolution, device=idx.device)
+        lo = torch.clamp(idx.amin(0) - 1, min=0)
+        hi = torch.minimum(idx.amax(0) + 2, res)
+        cs = self.cell_size()
+        (x0, y0, z0), (x1, y1, z1) = lo.tolist(), hi.tolist()
+        self.aabb = torch.stack([self.aabb[0] + lo * cs, self.aabb[0] + hi * cs])
+        self.density = self.density[x0:x1, y0:y1, z0:z1].contiguous()
+        self._set_occupied(occ[x0:x1, y0:y1, z0:z1])
+        return self.aabb
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Tightening changes buffer shapes: take the checkpoint's shapes before the default copy.
+        for name in ("density", "bitfield"):
+            if prefix + name in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[prefix + name], device=self.density.device))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self._set_levels()
+        self._tightened = not torch.equal(self.aabb, self.scene_aabb)
+
+    # -- sampling -----------------------------------------------------------------------------------------
+
+    def sample(self, field, rays_o: torch.Tensor, rays_d: torch.Tensor, step: float):
+        """Packed samples (ray_indices [S] int32, t_start [S], t_end [S]) sorted by ray, for render_rays.
+
+        With grad enabled: S = self.capacity (at most max_samples; SampleBudget plans it), no host sync, unused
+        slots owned by dummy ray R with zero length;
+        `self.demand` holds the untruncated count (device). Without grad: exact size, and samples behind
+        transmittance < early_stop_eps (field.density evaluated without grad) are dropped.
+        """
+        aabb = self.aabb.to(rays_o)
+        if torch.is_grad_enabled():
+            ray_idx, t0, t1, self.demand = march(rays_o, rays_d, aabb, self.bitfield, self.levels, step,
+                                                 self.capacity)
+            return ray_idx, t0, t1
+        ray_idx, t0, t1, _ = march(rays_o, rays_d, aabb, self.bitfield, self.levels, step)
+        marched = t0.shape[0]
+        if self.early_stop_eps > 0 and marched:
+            mid = 0.5 * (t0 + t1)
+            idx = ray_idx.long()
+            sigma = field.density(rays_o[idx] + mid[:, None] * rays_d[idx]).to(t0.dtype)
+            keep = transmittance_before(sigma, t0, t1, ray_idx, rays_o.shape[0]) >= self.early_stop_eps
+            ray_idx, t0, t1 = ray_idx[keep], t0[keep], t1[keep]
+        near, far = ray_aabb_intersect(rays_o, rays_d, self.scene_aabb.to(rays_o))
+        box = torch.where(far > near, torch.ceil(far / step - 0.5) - torch.ceil(near / step - 0.5), 0.0).sum()
+        self._stats["rays"] += rays_o.shape[0]
+        self._stats["box_samples"] += int(box)
+        self._stats["marched_samples"] += marched
+        self._stats["rendered_samples"] += t0.shape[0]
+        return ray_idx, t0, t1
+
+    def reset_stats(self) -> None:
+        self._stats = {"rays": 0, "box_samples": 0, "marched_samples": 0, "rendered_samples": 0}
+
+    def sample_stats(self) -> dict:
+        """Counters of the rendering (no-grad) samples since reset_stats(), and the derived fractions:
+        skipped_fraction (of the dense samples in the scene box, skipped as empty), terminated_fraction (of
+        the marched samples, dropped by early termination), samples_per_ray (rendered)."""
+        s = dict(self._stats)
+        s["skipped_fraction"] = 1.0 - s["marched_samples"] / max(1, s["box_samples"])
+        s["terminated_fraction"] = 1.0 - s["rendered_samples"] / max(1, s["marched_samples"])
+        s["samples_per_ray"] = s["rendered_samples"] / max(1, s["rays"])
+        return s
+
+
+class SampleBudget:
+    """Ray count and sample buffer size per training step, planned from an earlier step's demand with no
+    host sync: record() copies the demand (a device count) to pinned host memory without blocking, and
+    plan() uses it once the copy has landed (a CUDA event says so), usually one step late.
+
+    With s = demand / rays from the last landed record: rays = min(max_rays, fill * max_samples / s) and
+    capacity = min(max_samples, headroom * rays * s) rounded up to a multiple of `granule`, so a batch
+    whose rays need few samples does not pay for a full buffer. Before any record: (max_rays, max_samples).
+    """
+
+    def __init__(self, max_samples: int, max_rays: int, fill: float = 0.9, headroom: float = 1.15,
+                 min_rays: int = 64, granule: int = 1 << 10):
+        self.max_samples = max_samples
+        self.max_rays = max_rays
+        self.fill = fill
+        self.headroom = headroom
+        self.min_rays = min(min_rays, max_rays)
+        self.granule = granule
+        self.rays, self.capacity = max_rays, max_samples
+        self._host = None
+        self._event = None
+        self._pending_rays = 0
+
+    def record(self, demand: torch.Tensor, n_rays: int) -> None:
+        """Note the untruncated sample count (device tensor) of a step that used n_rays rays."""
+        if self._host is None:
+            cuda = demand.device.type == "cuda"
+            self._host = torch.zeros(1, dtype=torch.int64, pin_memory=cuda)
+            self._event = torch.cuda.Event() if cuda else None
+        self._host.copy_(demand.reshape(1), non_blocking=True)
+        if self._event is not None:
+            self._event.record()
+        self._pending_rays = n_rays
+
+    def plan(self) -> tuple[int, int]:
+        """(rays, buffer capacity) for the next step."""
+        if self._pending_rays and (self._event is None or self._event.query()):
+            per_ray = max(int(self._host.numpy()[0]) / self._pending_rays, 1e-3)  # host memory: no sync
+            self._pending_rays = 0
+            rays = min(self.max_rays, self.fill * self.max_samples / per_ray)
+            self.rays = int(max(self.min_rays, rays))
+            need = self.headroom * self.rays * per_ray
+            self.capacity = int(min(self.max_samples, self.granule * math.ceil(need / self.granule)))
+        return self.rays, self.capacity
