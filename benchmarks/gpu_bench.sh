@@ -13,16 +13,16 @@ shift || true
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/card.txt"
 case "$what" in
   tests)
-    python3 -m pytest -q -x -k cuda -p no:cacheprovider tests/test_kernels.py tests/test_render.py \
+    python3 -P -m pytest -q -x -k cuda -p no:cacheprovider tests/test_kernels.py tests/test_render.py \
       tests/test_march.py tests/test_occupancy.py tests/test_visibility.py "$@" 2>&1 | tee "$OUT/tests_cuda.log" | tail -5
     ;;
   lego)
-    python3 -m gridnerf bench --data /tmp/lego_400 --config lego --device cuda --compare-dense \
+    python3 -P -m gridnerf bench --data /tmp/lego_400 --config lego --device cuda --compare-dense \
       --budgets "${BUDGETS:-10,30,60,120}" --eval-views "${EVAL_VIEWS:-25}" --dense-views "${DENSE_VIEWS:-20}" \
       --out "$OUT/lego" "$@" 2>&1 | tee "$OUT/bench_lego.log" | tail -25
     ;;
   procedural)
-    python3 -m gridnerf bench --scene spheres --device cuda --compare-dense --budgets 5,10,30 \
+    python3 -P -m gridnerf bench --scene spheres --device cuda --compare-dense --budgets 5,10,30 \
       --out "$OUT/spheres" "$@" 2>&1 | tee "$OUT/bench_spheres.log" | tail -12
     ;;
 esac

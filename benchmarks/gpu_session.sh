@@ -7,7 +7,7 @@
 set -euo pipefail
 stage=${1:?stage1 | stage2 | run}
 shift || true
-export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0
+export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
 case "$stage" in
   stage1)
     mkdir -p /tmp/gpu /tmp/lego_400

@@ -24,7 +24,6 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-import tomli_w
 
 from .config import Config
 from .errors import ConfigError
@@ -226,6 +225,8 @@ def config_to_dict(cfg: Config) -> dict:
 
 
 def dumps(cfg: Config) -> str:
+    import tomli_w  # only writers need it
+
     return tomli_w.dumps(config_to_dict(cfg))
 
 

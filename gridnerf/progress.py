@@ -78,6 +78,7 @@ class Progress:
         self.trainer = trainer
         self.total = total_steps
         self.log_every = max(1, log_every)
+        self.reported_non_finite = 0
         self.log = log
         self.check = check
         self.on_step = on_step
@@ -114,6 +115,12 @@ class Progress:
     def report(self, loss: torch.Tensor):
         value = float(loss)  # the one host sync per log_every steps
         self.last_loss = value
+        skipped, first = self.trainer.check_health()  # raises once the run has diverged
+        if skipped > self.reported_non_finite:
+            if self.log is not None and self.reported_non_finite == 0:
+                self.log(f"step {first}: non-finite loss or gradient, update skipped "
+                         "(further skips are counted, not logged)")
+            self.reported_non_finite = skipped
         psnr = -10.0 * math.log10(max(value, 1e-12))
         s = self.stats()
         self.bar.set_postfix_str(f"loss {value:.2e}, psnr {psnr:.2f}, rays/s {_si(s['rays_per_s'])}, "

@@ -49,3 +49,12 @@ def ray_aabb_intersect(origins: torch.Tensor, dirs: torch.Tensor, aabb: torch.Te
     miss = ~(far >= near) | ~torch.isfinite(near) | flat.all(-1)  # also catches NaN origins
     zero = torch.zeros_like(near)
     return torch.where(miss, zero, near), torch.where(miss, zero, far)
+
+
+def unit_directions(dirs: torch.Tensor) -> torch.Tensor:
+    """Directions [R, 3] scaled to unit length; zero-length ones stay zero (ray_aabb_intersect: a miss).
+
+    Both renderers apply this, so t, depth and step are in world units whatever |d| the caller gave.
+    """
+    norm = torch.linalg.norm(dirs, dim=-1, keepdim=True)
+    return dirs / torch.where(norm > 0, norm, torch.ones_like(norm))

@@ -6,11 +6,9 @@ the dense reference, forward and backward, and float64 finite differences.
 Rules under test:
 - ray_aabb_intersect gives near >= 0 and far >= near; a ray that misses has near == far (no sample), so
   "near > far" never reaches the renderer; a composite sample with t_end < t_start has tau < 0 -> 0.
-- Directions: render_rays / render_rays_dense assume unit directions. With d not unit, t is in units of |d|:
-  samples are [k step, (k+1) step] in t, so the optical depth of a sample is sigma * step while it covers
-  step * |d| of space (density effectively divided by |d|), depth comes out in units of |d|, and the SH colour
-  sees the unnormalised d. The march kernel accepts any d (documented there); the dense reference truncates
-  rays with |d| < 1 (see the xfail tests).
+- Directions: render_rays / render_rays_dense normalise them (gridnerf.data.rays.unit_directions), so t,
+  depth and step are in world units; a zero direction is a miss. Called directly, the march kernel accepts
+  any d (t in units of |d|) while its twin truncates rays with |d| < 1 (see the xfail test).
 """
 import gridnerf.data  # noqa: F401  (import order free of the data <-> reference cycle)
 import math
@@ -365,28 +363,30 @@ def test_render_all_background_batch(device, record):
     record.example(15)
 
 
-def test_render_non_unit_directions_scaling_law(device, record):
-    """What happens today with d not unit (t in units of |d|): render(o, 2 d, step) equals, exactly, the render
-    of (o, d, 2 step) with the density halved, depth halved. Shown on a view-independent field (sh degree 0;
-    the SH colour would otherwise see 2 d)."""
-    field = make_field(device, sh_degree=0)
+def test_render_non_unit_directions_are_normalised(device, record):
+    """Documented rule: both renderers normalise directions, so render(o, s d) == render(o, d) for any
+    s > 0 (t, depth and step in world units), and a zero direction is a miss (background, opacity 0)."""
+    field = make_field(device)
     gen = torch.Generator().manual_seed(13)
     o, d = outside_rays(AABB, gen, 64)
     o, d = o.float().to(device), d.float().to(device)
     aabb = AABB.to(device)
     with torch.no_grad():
-        a = render_rays(field, o, 2 * d, aabb, 0.01, None)
-        b = render_rays(Scaled(field, 0.5), o, d, aabb, 0.02, None)
-    torch.testing.assert_close(a.rgb, b.rgb, rtol=0, atol=1e-6)
-    torch.testing.assert_close(a.opacity, b.opacity, rtol=0, atol=1e-6)
-    torch.testing.assert_close(2 * a.depth, b.depth, rtol=0, atol=1e-5)
-    record.error(max(float((a.rgb - b.rgb).abs().max()), float((2 * a.depth - b.depth).abs().max())), "exact")
-    record.example(64)
+        a = render_rays(field, o, d, aabb, 0.01, None)
+        errs = []
+        for scale in (1e-3, 0.5, 2.0, 1e3):
+            b = render_rays(field, o, scale * d, aabb, 0.01, None)
+            c = render_rays_dense(field, o, scale * d, aabb, 0.01, None)
+            for x in (b, c):
+                torch.testing.assert_close(x.rgb, a.rgb, rtol=0, atol=1e-5)
+                torch.testing.assert_close(x.depth, a.depth, rtol=0, atol=1e-4)
+                errs.append(float((x.rgb - a.rgb).abs().max()))
+        z = render_rays(field, o[:4], torch.zeros_like(d[:4]), aabb, 0.01, torch.ones(3, device=device))
+    assert (z.opacity == 0).all() and (z.rgb == 1).all()
+    record.error(max(errs))
+    record.example(64 * 8 + 4)
 
 
-@pytest.mark.xfail(strict=True, reason="render_rays neither normalises nor rejects non-unit directions: with "
-                   "|d| = 2 the optical depth of each sample is sigma * step over step * |d| of space, so opacity "
-                   "is that of density sigma / |d| (and depth is in units of |d|)")
 def test_render_non_unit_directions_normalised_or_rejected(device):
     field = make_field(device)
     gen = torch.Generator().manual_seed(14)
