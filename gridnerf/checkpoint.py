@@ -9,6 +9,7 @@ Contents (a plain dict of tensors, numbers, strings, lists and dicts):
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import tempfile
 import warnings
@@ -134,7 +135,11 @@ def _load_budget(budget, st: dict) -> None:
 def save_checkpoint(trainer, path: Path, train_seconds: float | None = None) -> Path:
     """Write the trainer's checkpoint to path atomically; returns path."""
     state = trainer_state(trainer, train_seconds)
-    atomic_write(Path(path), lambda f: torch.save(state, f))
+    # Serialise in memory first: torch.save straight into a file on a full disk fails with a RuntimeError
+    # from its zip writer, while a plain write reports ENOSPC as the OSError the CLI turns into one line.
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(Path(path), buffer.getbuffer())
     return Path(path)
 
 

@@ -257,10 +257,6 @@ def test_full_disk_loses_nothing_and_resume_continues(tiny_run):
         assert load_checkpoint(run / "checkpoint.pt")["global_step"] == 60
 
 
-@pytest.mark.xfail(strict=True, reason="bug: torch.save into the atomic tmp file on a full disk raises "
-                   "RuntimeError('[enforce fail at inline_container.cc:672] . unexpected pos ...'), not "
-                   "OSError(ENOSPC); save_checkpoint passes it through, so the CLI reports an internal error "
-                   "(exit 1) instead of 'No space left on device' (exit 2)")
 def test_full_disk_error_is_one_clear_line(tiny_run):
     with tmpfs("4m") as disk:
         run, before, (rc, out, err) = _train_on_full_disk(tiny_run, disk)
