@@ -346,10 +346,10 @@ class OccupancyGrid(nn.Module):
     def sample(self, field, rays_o: torch.Tensor, rays_d: torch.Tensor, step: float):
         """Packed samples (ray_indices [S] int32, t_start [S], t_end [S]) sorted by ray, for render_rays.
 
-        With grad enabled: S = self.capacity (at most max_samples; SampleBudget plans it), no host sync, unused
-        slots owned by dummy ray R with zero length;
-        `self.demand` holds the untruncated count (device). Without grad: exact size, and samples behind
-        transmittance < early_stop_eps (field.density evaluated without grad) are dropped.
+        With grad enabled (training): S = self.capacity (<= max_samples, planned by SampleBudget) and no
+        host sync; unused slots belong to a dummy ray R and have zero length, and `self.demand` keeps the
+        untruncated count (device). Without grad (rendering): exact size, and the samples behind
+        transmittance < early_stop_eps (field.density evaluated on every marched sample) are dropped.
         """
         aabb = self.aabb.to(rays_o)
         if torch.is_grad_enabled():

@@ -38,13 +38,14 @@ def ray_box(o: Any, d: Any, lo: Any, hi: Any):
     """(near, far) of a ray and a box, near >= 0. A miss (also NaN input or a zero direction) gives
     near == far == 0, as ray_aabb_intersect does, so no sample and no endless loop."""
     zero = type(o[0])(0.0)
+    big = type(o[0])(1.0e30)  # far stays here only if every component of d is zero
     near = zero
-    far = type(o[0])(1.0e30)
+    far = big
     near, far = _slab(o[0], d[0], lo[0], hi[0], near, far)
     near, far = _slab(o[1], d[1], lo[1], hi[1], near, far)
     near, far = _slab(o[2], d[2], lo[2], hi[2], near, far)
-    flat = d[0] == zero and d[1] == zero and d[2] == zero
-    if flat or not (far >= near) or not wp.isfinite(near) or not wp.isfinite(far):
+    finite = wp.isfinite(o[0] + o[1] + o[2] + d[0] + d[1] + d[2])  # min/max may drop a NaN: test inputs
+    if not finite or not (far >= near) or not (far < big):
         near = zero
         far = zero
     return near, far

@@ -1,6 +1,5 @@
 """The skipping march against the brute-force traversal, the dense samples it must be a subset of, and the
 renderer on degenerate rays."""
-import gridnerf.data  # noqa: F401  (imports gridnerf.reference in an order free of the data <-> reference cycle)
 import math
 
 import pytest

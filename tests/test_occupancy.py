@@ -1,11 +1,11 @@
 """Occupancy kernels against their twins, the grid's update rules, visibility, tightening, state dicts,
 the sample budget, and training with occupancy (no host sync; accelerated vs dense on a trained field)."""
-import gridnerf.data  # noqa: F401  (imports gridnerf.reference in an order free of the data <-> reference cycle)
 import io
 import math
 
 import pytest
 import torch
+from torch.overrides import TorchFunctionMode
 
 from gridnerf import ops, reference
 from gridnerf.config import Config
@@ -259,39 +259,22 @@ def tiny_scene():
     return make_procedural_scene("spheres", resolution=16, n_train=6, n_test=1)
 
 
-class HostSyncGuard:
-    """Make the Tensor methods that read device values on the host raise (a CPU stand-in for
-    torch.cuda.set_sync_debug_mode), including boolean-mask indexing and nonzero."""
+class HostSyncGuard(TorchFunctionMode):
+    """Refuse the tensor operations that read device values on the host (a CPU stand-in for
+    torch.cuda.set_sync_debug_mode): item, tolist, bool/int/float/index, nonzero, numpy, boolean masks."""
 
-    NAMES = ("item", "tolist", "__bool__", "__int__", "__float__", "__index__", "nonzero", "numpy")
+    REFUSED = {torch.Tensor.item, torch.Tensor.tolist, torch.Tensor.__bool__, torch.Tensor.__int__,
+               torch.Tensor.__float__, torch.Tensor.__index__, torch.Tensor.nonzero, torch.nonzero,
+               torch.Tensor.numpy, torch.masked_select, torch.Tensor.masked_select}
 
-    def __enter__(self):
-        self.saved = {n: getattr(torch.Tensor, n) for n in self.NAMES}
-        self.getitem = torch.Tensor.__getitem__
-
-        def refuse(name):
-            def f(*args, **kwargs):
-                raise AssertionError(f"host sync: Tensor.{name}")
-            return f
-
-        for n in self.NAMES:
-            setattr(torch.Tensor, n, refuse(n))
-        getitem = self.getitem
-
-        def checked_getitem(t, index):
-            parts = index if isinstance(index, tuple) else (index,)
-            if any(isinstance(p, torch.Tensor) and p.dtype == torch.bool for p in parts):
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        if func in self.REFUSED:
+            raise AssertionError(f"host sync: {func.__name__}")
+        if func is torch.Tensor.__getitem__:
+            index = args[1] if isinstance(args[1], tuple) else (args[1],)
+            if any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in index):
                 raise AssertionError("host sync: boolean mask indexing")
-            return getitem(t, index)
-
-        torch.Tensor.__getitem__ = checked_getitem
-        return self
-
-    def __exit__(self, *exc):
-        for n, f in self.saved.items():
-            setattr(torch.Tensor, n, f)
-        torch.Tensor.__getitem__ = self.getitem
-        return False
+        return func(*args, **(kwargs or {}))
 
 
 def test_trainer_step_with_occupancy_has_no_host_sync(tiny_scene):
@@ -322,7 +305,6 @@ def test_trainer_step_with_occupancy_has_no_host_sync(tiny_scene):
             torch.cuda.set_sync_debug_mode("default")
 
 
-@pytest.mark.slow
 def test_trained_field_accelerated_matches_dense():
     """Train with occupancy on a procedural scene, then render the test views both ways: accelerated vs
     dense >= 45 dB, and their PSNRs against ground truth within 0.1 dB.

@@ -199,7 +199,7 @@ def test_occupancy_levels_of_the_occupancy_grid():
     g = torch.Generator().manual_seed(0)
     est.density = torch.rand(16, 16, 16, generator=g) ** 8 * 10
     est.threshold = torch.tensor([1.0])
-    est._refresh()
+    est._set_occupied(est.density > est.threshold)
     levels = grids.occupancy_levels(est)
     assert [lv.occupied.shape for lv in levels] == [(16, 16, 16), (8, 8, 8), (4, 4, 4)]
     fine = levels[0].occupied.values

@@ -188,9 +188,6 @@ def test_march_non_unit_directions_scale_t(device, scale, record):
     record.example(64)
 
 
-@pytest.mark.xfail(strict=True, reason="gridnerf/reference.py uniform_samples gives every ray ceil(diag/step)+3 "
-                   "slots, enough only for |d| >= 1: with |d| = 0.5 the dense reference (and march_torch) drop the "
-                   "far part of the ray while the march kernel (directions need not be unit) keeps it")
 def test_march_twin_matches_kernel_for_short_directions(device):
     o = torch.tensor([[-2.0, 0.1, 0.2]], device=device)
     d = torch.tensor([[0.5, 0.0, 0.0]], device=device)
