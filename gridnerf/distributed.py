@@ -437,6 +437,9 @@ class CliSession:
         if tr is None or tr._at_rest:
             with contextlib.suppress(Exception):
                 broadcast_object(_DONE)
+                # Every rank leaves through this barrier before the group is torn down: destroying it
+                # while a follower still reads the broadcast killed that worker ("terminate called").
+                dist.barrier(group=control_group())
             shutdown()
 
     def follow(self) -> int:
@@ -453,6 +456,8 @@ class CliSession:
                 if msg == ("train",):
                     trainer.train()
         except _LeaderDone:
+            with contextlib.suppress(Exception):
+                dist.barrier(group=control_group())
             shutdown()
             return 0
 
@@ -488,10 +493,12 @@ def _cli_worker(r: int, nproc: int, port: int, args, device: str) -> None:
     rc = _run_cli(args)
     if _SESSION is not None:
         _SESSION.finish()  # rank 0 (atexit does not run in spawned workers)
+    shutdown()
     sys.stdout.flush()
     sys.stderr.flush()
-    if rc:
-        sys.exit(rc)
+    # Leave without interpreter teardown: c10d's static destructors sometimes abort a finished worker
+    # ("terminate called without an active exception"), turning a good run into a failed exit code.
+    os._exit(rc)
 
 
 def _run_cli(args) -> int:
