@@ -28,6 +28,23 @@ def _corner(base: int, bit: int, res: int):
     return wp.min(base + bit, res - 1)
 
 
+@wp.func
+def corner_weight(corner: int, fx: Any, fy: Any, fz: Any):
+    """Trilinear weight of cell corner `corner` (bits x, y, z = corner >> 2, >> 1, & 1) at fractions f."""
+    one = type(fx)(1.0)
+    wx = wp.where((corner >> 2) == 1, fx, one - fx)
+    wy = wp.where(((corner >> 1) & 1) == 1, fy, one - fy)
+    wz = wp.where((corner & 1) == 1, fz, one - fz)
+    return wx * wy * wz
+
+
+@wp.func
+def corner_index(corner: int, bx: int, by: int, bz: int, res_x: int, res_y: int, res_z: int):
+    """Flat index (x slowest, z fastest) of cell corner `corner` of the cell whose lower corner is b."""
+    return ((_corner(bx, corner >> 2, res_x) * res_y + _corner(by, (corner >> 1) & 1, res_y)) * res_z
+            + _corner(bz, corner & 1, res_z))
+
+
 @wp.kernel
 def trilinear_forward(
     grid: wp.array2d(dtype=Any),
@@ -41,17 +58,10 @@ def trilinear_forward(
     bx, fx = _cell(coords[i, 0], res_x)
     by, fy = _cell(coords[i, 1], res_y)
     bz, fz = _cell(coords[i, 2], res_z)
-    one = type(fx)(1.0)
     acc = type(fx)(0.0)
     for corner in range(8):
-        dx = corner >> 2
-        dy = (corner >> 1) & 1
-        dz = corner & 1
-        wx = wp.where(dx == 1, fx, one - fx)
-        wy = wp.where(dy == 1, fy, one - fy)
-        wz = wp.where(dz == 1, fz, one - fz)
-        v = (_corner(bx, dx, res_x) * res_y + _corner(by, dy, res_y)) * res_z + _corner(bz, dz, res_z)
-        acc += wx * wy * wz * grid[v, f]
+        v = corner_index(corner, bx, by, bz, res_x, res_y, res_z)
+        acc += corner_weight(corner, fx, fy, fz) * grid[v, f]
     out[i, f] = acc
 
 
@@ -69,14 +79,7 @@ def trilinear_backward(
     bx, fx = _cell(coords[i, 0], res_x)
     by, fy = _cell(coords[i, 1], res_y)
     bz, fz = _cell(coords[i, 2], res_z)
-    one = type(fx)(1.0)
     g = grad_out[i, f]
     for corner in range(8):
-        dx = corner >> 2
-        dy = (corner >> 1) & 1
-        dz = corner & 1
-        wx = wp.where(dx == 1, fx, one - fx)
-        wy = wp.where(dy == 1, fy, one - fy)
-        wz = wp.where(dz == 1, fz, one - fz)
-        v = (_corner(bx, dx, res_x) * res_y + _corner(by, dy, res_y)) * res_z + _corner(bz, dz, res_z)
-        wp.atomic_add(grad_grid, v, f, wx * wy * wz * g)
+        v = corner_index(corner, bx, by, bz, res_x, res_y, res_z)
+        wp.atomic_add(grad_grid, v, f, corner_weight(corner, fx, fy, fz) * g)

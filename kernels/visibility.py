@@ -26,7 +26,7 @@ from typing import Any
 import warp as wp
 
 from .composite import kahan_add, one_minus_exp_neg, sanitized_tau
-from .trilinear import _cell, _corner
+from .trilinear import _cell, _corner, corner_weight
 
 
 @wp.func
@@ -37,16 +37,10 @@ def _density_at(density: wp.array3d(dtype=Any), cx: Any, cy: Any, cz: Any):
     bx, fx = _cell(cx, rx)
     by, fy = _cell(cy, ry)
     bz, fz = _cell(cz, rz)
-    one = type(fx)(1.0)
     acc = type(fx)(0.0)
     for corner in range(8):
-        dx = corner >> 2
-        dy = (corner >> 1) & 1
-        dz = corner & 1
-        wx = wp.where(dx == 1, fx, one - fx)
-        wy = wp.where(dy == 1, fy, one - fy)
-        wz = wp.where(dz == 1, fz, one - fz)
-        acc += wx * wy * wz * density[_corner(bx, dx, rx), _corner(by, dy, ry), _corner(bz, dz, rz)]
+        acc += corner_weight(corner, fx, fy, fz) * density[
+            _corner(bx, corner >> 2, rx), _corner(by, (corner >> 1) & 1, ry), _corner(bz, corner & 1, rz)]
     return acc
 
 
