@@ -19,7 +19,7 @@ from .kernels import march as march_kernels
 from .kernels import occupancy as occ_kernels
 from .ops import _alloc, launch
 from .reference import sanitize_optical_depth, segment_offsets
-from .twins_occupancy import unpack_bits_torch
+from .twins_occupancy import build_bitfield_torch, unpack_bits_torch
 
 UNSEEN = -1.0  # density of a cell no training camera sees: never updated, never occupied
 _EVAL_CHUNK = 1 << 18  # points per density_fn call in update()
@@ -196,7 +196,10 @@ class OccupancyGrid(nn.Module):
 
     def cell_size(self) -> torch.Tensor:
         """[3] side lengths of a level-0 cell."""
-        return (self.aabb[1] - self.aabb[0]) / torch.tensor(self.resolution, device=self.aabb.device)
+        # torch.full, not torch.tensor(resolution, device=...): a host-to-device copy would wait for the GPU
+        res = torch.full((3,), float(self.resolution[0]), device=self.aabb.device)
+        res[1], res[2] = float(self.resolution[1]), float(self.resolution[2])
+        return (self.aabb[1] - self.aabb[0]) / res
 
     def occupied(self, level: int = 0) -> torch.Tensor:
         """Occupancy of one level as a bool grid [rx, ry, rz]."""
@@ -214,10 +217,14 @@ class OccupancyGrid(nn.Module):
         self.levels = torch.tensor(rows, dtype=torch.int32, device=self.density.device)
 
     def _set_occupied(self, occupied: torch.Tensor):
-        """Level table and bitfield (all levels) from a bool grid [X, Y, Z] of the density's shape."""
+        """Level table and bitfield (all levels) from a bool grid [X, Y, Z] of the density's shape.
+
+        By the torch twin (bit-identical to the kernels, tested): it runs at construction, which must
+        launch no Warp kernel, as a module built on the CPU and moved to CUDA may sit where Warp has no
+        CPU compiler; and it is rare (construction, mark_invisible, tighten), never per step."""
         self._set_levels()
-        self.bitfield = build_bitfield(occupied.float(), torch.full((1,), 0.5, device=occupied.device),
-                                       self.n_levels)
+        self.bitfield = build_bitfield_torch(occupied.float(), torch.full((1,), 0.5, device=occupied.device),
+                                             self.n_levels)
 
     def _generator(self, device: torch.device) -> torch.Generator:
         key = str(device)

@@ -17,6 +17,10 @@ import warp as wp
 
 from .occupancy import bit_is_set
 
+# No FMA contraction: the slab and sample arithmetic must round exactly as the torch twin does (separate
+# multiply and add), or a sample on the box boundary can appear on one side and not the other.
+wp.set_module_options({"enable_backward": False, "fuse_fp": False})
+
 FACE_TOL = 4.0e-6  # relative slack at block faces: a few float32 ulps of the coordinates involved
 
 
