@@ -36,6 +36,7 @@ class VoxelField(nn.Module):
         self.density_shift = density_shift
         res = _as_res(resolution)
         self.grid = nn.Parameter(torch.empty(*res, feat_dim).uniform_(-init_scale, init_scale))
+        self._set_voxel_scale()
         self.density_net = nn.Sequential(nn.Linear(feat_dim, hidden), nn.ReLU(inplace=True),
                                          nn.Linear(hidden, 1 + geo_feat_dim))
         self.color_net = nn.Sequential(nn.Linear(geo_feat_dim + sh_dim(sh_degree), hidden), nn.ReLU(inplace=True),
@@ -45,11 +46,22 @@ class VoxelField(nn.Module):
     def resolution(self) -> tuple[int, int, int]:
         return tuple(self.grid.shape[:3])
 
+    def _set_voxel_scale(self):
+        # (res - 1) / box size [3] as a device buffer: building it per query from Python numbers would be a
+        # host-to-device copy, which waits for the GPU stream inside every training step.
+        res = torch.tensor(self.resolution, dtype=torch.float64, device=self.aabb.device)
+        self.register_buffer("_voxel_scale", (res - 1) / (self.aabb[1] - self.aabb[0]).double(), persistent=False)
+        self._scale_key = (self.resolution, self.grid.device)
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        super()._load_from_state_dict(*args, **kwargs)
+        self._set_voxel_scale()  # the box or the grid may have changed
+
     def to_voxel(self, x: torch.Tensor) -> torch.Tensor:
         """World points [N, 3] -> voxel coordinates [N, 3] (0 .. res-1 across the box)."""
-        lo, hi = self.aabb[0].to(x), self.aabb[1].to(x)
-        scale = torch.tensor(self.resolution, dtype=x.dtype, device=x.device) - 1
-        return (x - lo) / (hi - lo) * scale
+        if self._scale_key != (self.resolution, self.grid.device):  # the grid was replaced
+            self._set_voxel_scale()
+        return (x - self.aabb[0].to(x)) * self._voxel_scale.to(x)
 
     def _decode_density(self, feats: torch.Tensor):
         h = self.density_net(feats)
@@ -78,9 +90,10 @@ class VoxelField(nn.Module):
         vol = self.grid.permute(3, 0, 1, 2)[None]
         new = F.interpolate(vol, size=res, mode="trilinear", align_corners=True)[0].permute(1, 2, 3, 0)
         self.grid = nn.Parameter(new.contiguous())
+        self._set_voxel_scale()
 
     def voxel_size(self) -> torch.Tensor:
-        return (self.aabb[1] - self.aabb[0]) / (torch.tensor(self.resolution, device=self.aabb.device) - 1)
+        return (self.aabb[1] - self.aabb[0]) / (self._voxel_scale.new_tensor(self.resolution) - 1)
 
 
 def default_step(aabb: torch.Tensor, divisions: int = 1024) -> float:

@@ -36,15 +36,37 @@ def _alloc(shape, like: torch.Tensor, dtype=None) -> torch.Tensor:
     return torch.empty(shape, dtype=dtype, device=like.device)
 
 
+_WP_DEVICES: dict = {}
+_WP_STREAMS: dict = {}
+
+
+def _warp_device(device: torch.device):
+    key = str(device)
+    if key not in _WP_DEVICES:
+        if wp.config.log_level < wp.LOG_WARNING:
+            wp.config.log_level = wp.LOG_WARNING  # module-load chatter would drown the progress bar
+        wp.init()
+        _WP_DEVICES[key] = wp.device_from_torch(device)
+    return _WP_DEVICES[key]
+
+
+def _warp_stream(device: torch.device):
+    """torch's current stream as a Warp stream, cached by its handle: wp.stream_from_torch builds a new
+    wp.Stream each call, a cost paid on every launch of the training step."""
+    ts = torch.cuda.current_stream(device)
+    key = (ts.device_index, ts.cuda_stream)
+    stream = _WP_STREAMS.get(key)
+    if stream is None:
+        stream = _WP_STREAMS[key] = wp.stream_from_torch(ts)
+    return stream
+
+
 def launch(kernel, dim, inputs, outputs, device: torch.device):
     """Launch a Warp kernel on torch tensors (converted with wp.from_torch) on torch's current stream."""
-    if wp.config.log_level < wp.LOG_WARNING:
-        wp.config.log_level = wp.LOG_WARNING  # module-load chatter would drown the progress bar
-    wp.init()
+    wp_device = _warp_device(device)
     conv = [wp.from_torch(t, requires_grad=False) if isinstance(t, torch.Tensor) else t for t in inputs]
     outs = [wp.from_torch(t, requires_grad=False) for t in outputs]
-    wp_device = wp.device_from_torch(device)
-    stream = wp.stream_from_torch(torch.cuda.current_stream(device)) if device.type == "cuda" else None
+    stream = _warp_stream(device) if device.type == "cuda" else None
     wp.launch(kernel, dim=dim, inputs=conv, outputs=outs, device=wp_device, stream=stream)
 
 
@@ -114,6 +136,10 @@ class _Composite(torch.autograd.Function):
             launch(composite_kernels.composite_backward, n_rays,
                    [sigma, rgb, t_start, t_end, offsets, g_rgb, g_opacity, g_depth],
                    [grad_sigma, grad_rgb], sigma.device)
+        # Samples past the last ray's run (padding of ray index >= n_rays) belong to no thread: zero grads.
+        tail = torch.arange(sigma.shape[0], device=sigma.device) >= offsets[-1]
+        grad_sigma.masked_fill_(tail, 0.0)
+        grad_rgb.masked_fill_(tail[:, None], 0.0)
         return grad_sigma, grad_rgb, None, None, None
 
 
@@ -124,6 +150,8 @@ def composite(sigma, rgb, t_start, t_end, ray_indices, n_rays: int, background=N
     background: None, [3] or [n_rays, 3]. Returns rgb [n_rays, 3], opacity [n_rays] and depth [n_rays]
     (weighted mean of sample midpoints, not normalised). Differentiable in sigma and rgb.
     Samples must be sorted by ray: this is not checked, as a check would synchronise with the host.
+    Trailing samples with ray index >= n_rays (the padding of a fixed-size training buffer) are ignored
+    and get zero gradients: no thread walks them, so padding costs nothing.
     """
     from .reference import segment_offsets
 

@@ -32,18 +32,16 @@ def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.T
         ray_idx, t0, t1 = uniform_samples(rays_o, rays_d, aabb, step)
     else:
         ray_idx, t0, t1 = estimator.sample(field, rays_o, rays_d, step)
-        # A fixed-size (training) buffer ends in padding owned by a dummy ray n: render n + 1 rays and drop
-        # the last, so the padding gets defined (zero) gradients and no host sync is needed to cut it off.
+        # A fixed-size (training) buffer ends in padding owned by a dummy ray n: give it a zero row to
+        # gather from; composite() ignores it (zero gradients), so no host sync is needed to cut it off.
         rows = n + 1
         rays_o = torch.cat([rays_o, rays_o.new_zeros(1, 3)])
         rays_d = torch.cat([rays_d, rays_d.new_zeros(1, 3)])
-        if background is not None and background.dim() == 2:
-            background = torch.cat([background, background.new_zeros(1, 3)])
     idx = ray_idx.long()
     mid = 0.5 * (t0 + t1)
     x = rays_o[idx] + mid[:, None] * rays_d[idx]
     sigma, rgb = field.query(x, rays_d[idx])
-    out_rgb, opacity, depth = composite(sigma, rgb, t0, t1, idx, rows, background)
+    out_rgb, opacity, depth = composite(sigma, rgb, t0, t1, idx, n, background)
     live = (t1 > t0).to(rays_o.dtype)
     spr = torch.zeros(rows, dtype=rays_o.dtype, device=rays_o.device).index_add(0, idx, live)
-    return RenderOutput(out_rgb[:n], opacity[:n], depth[:n], spr[:n])
+    return RenderOutput(out_rgb, opacity, depth, spr[:n])

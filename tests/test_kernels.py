@@ -103,6 +103,37 @@ def test_composite_matches_twin(device, n_rays, max_samples, dtype, with_backgro
         torch.testing.assert_close(a, b, atol=gtol, rtol=gtol)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_composite_ignores_trailing_padding(device, dtype):
+    """Samples of ray index >= n_rays at the end (a training buffer's padding) change no output and get
+    exactly zero gradients, while the real samples' gradients equal the twin's on the unpadded batch."""
+    gen = torch.Generator().manual_seed(21)
+    n_rays = 37
+    sigma, rgb, t0, t1, ray_idx = random_packed(n_rays, 20, dtype, device, gen)
+    pad = 500
+    cast = lambda t: t.to(dtype).to(device)
+    sigma_p = torch.cat([sigma, cast(torch.rand(pad, generator=gen, dtype=torch.float64) * 30)]).requires_grad_(True)
+    rgb_p = torch.cat([rgb, cast(torch.rand(pad, 3, generator=gen, dtype=torch.float64))]).requires_grad_(True)
+    t0_p = torch.cat([t0, cast(torch.zeros(pad))])
+    t1_p = torch.cat([t1, cast(torch.rand(pad, generator=gen, dtype=torch.float64))])  # even non-empty padding
+    idx_p = torch.cat([ray_idx, torch.full((pad,), n_rays, dtype=ray_idx.dtype, device=device)])
+    with ops.poisoned_outputs():
+        out = ops.composite(sigma_p, rgb_p, t0_p, t1_p, idx_p, n_rays)
+    sigma.requires_grad_(True)
+    rgb.requires_grad_(True)
+    ref = reference.composite_torch(sigma, rgb, t0, t1, ray_idx, n_rays)
+    tol = 2e-6 if dtype == torch.float32 else 1e-12
+    for a, b in zip(out, ref):
+        torch.testing.assert_close(a, b, atol=tol, rtol=tol)
+    grads_out = [torch.randn(t.shape, generator=gen, dtype=torch.float64).to(dtype).to(device) for t in out]
+    g_k = torch.autograd.grad(out, (sigma_p, rgb_p), grads_out)
+    g_t = torch.autograd.grad(ref, (sigma, rgb), grads_out)
+    s = sigma.shape[0]
+    for a, b in zip(g_k, g_t):
+        assert torch.equal(a[s:], torch.zeros_like(a[s:]))
+        torch.testing.assert_close(a[:s], b, atol=5e-5 if dtype == torch.float32 else 1e-10, rtol=1e-4)
+
+
 def test_composite_gradcheck_float64(device):
     gen = torch.Generator().manual_seed(11)
     sigma, rgb, t0, t1, ray_idx = random_packed(4, 6, torch.float64, device, gen, empty_rays=False)
