@@ -4,7 +4,9 @@ torch.load(weights_only=True) (a checkpoint from a stranger cannot run code).
 Contents (a plain dict of tensors, numbers, strings, lists and dicts):
   format, version, field (state_dict), grid_resolution, optimizer (state_dict), global_step,
   train_seconds, generator (the Trainer's torch.Generator state), torch_rng (CPU RNG state),
-  cuda_rng (list, when CUDA is initialised), estimator (state_dict or None), config (resolved TOML).
+  cuda_rng (list, when CUDA is initialised), estimator (state_dict or None), config (resolved TOML),
+  visibility (with [visibility] enabled: the jointly distilled head, its optimiser, density snapshot and
+  generator, JointDistillation.state_dict()).
 """
 from __future__ import annotations
 
@@ -90,6 +92,9 @@ def trainer_state(trainer, train_seconds: float | None = None) -> dict:
     budget = getattr(trainer, "budget", None)
     if budget is not None:
         state["budget"] = _budget_state(budget)
+    vis = getattr(trainer, "visibility", None)
+    if vis is not None:
+        state["visibility"] = _to_cpu(vis.state_dict())
     return state
 
 
@@ -233,6 +238,11 @@ def restore_trainer(trainer, state: dict, path: Path | str = "checkpoint", rng: 
         budget = getattr(trainer, "budget", None)
         if budget is not None and state.get("budget") is not None:
             _load_budget(budget, state["budget"])
+        vis = getattr(trainer, "visibility", None)
+        if vis is not None and state.get("visibility") is not None:
+            vis.load_state_dict(state["visibility"], field=field, rng=False)
+        elif vis is not None and rng:  # resuming would restart the head silently; eval/render need no head
+            raise CheckpointError(f"{path}: the config distills a visibility head but the checkpoint has none")
     except CheckpointError:
         raise
     except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as e:
@@ -248,6 +258,9 @@ def restore_trainer(trainer, state: dict, path: Path | str = "checkpoint", rng: 
             n = min(len(state["cuda_rng"]), torch.cuda.device_count())
             for i in range(n):
                 torch.cuda.set_rng_state(state["cuda_rng"][i].cpu(), i)
+        vis = getattr(trainer, "visibility", None)
+        if vis is not None and (state.get("visibility") or {}).get("generator") is not None:
+            vis.generator.set_state(state["visibility"]["generator"].cpu())
         gens = state.get("estimator_generators")
         est = getattr(trainer, "estimator", None)
         if gens and est is not None and hasattr(est, "_generator"):

@@ -305,6 +305,11 @@ def cmd_train(args) -> int:
             f"({m['eval_seconds']:.1f} s)")
     print(f"step {m['steps']}/{tc.steps}: test PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.4f} "
           f"({m['n_views']} views), train {m['train_seconds']:.1f} s on {m['device']} -> {run.path}")
+    from .visibility_cli import save_joint_head
+
+    note = save_joint_head(trainer, run)  # [visibility] enabled: RUN/visibility.pt for `gridnerf relight`
+    if note:
+        print(note)
     return 0
 
 

@@ -61,6 +61,7 @@ class TrainConfig:
     tv_weight: float = 0.0
     seed: int = 0
     device: str = "auto"             # auto | cpu | cuda
+    tf32: bool = True                # TensorFloat-32 matmuls for the MLPs on CUDA (Ampere and newer)
     eval_every: int = 0              # 0 = only at the end
     log_every: int = 50
     checkpoint_every: int = 0        # 0 = only at the end

@@ -26,7 +26,12 @@ def visibility_march(density: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor,
     with torch.no_grad():
         dens = density.detach().to(device=dev, dtype=dt).contiguous()
         a = aabb.detach().to(device=dev, dtype=dt).reshape(-1)
-        params = torch.cat([a, torch.tensor([float(step), float(eps)], dtype=dt, device=dev)])
+        # fill_ with numbers, not torch.tensor([...], device=...): that is a host-to-device copy, which
+        # synchronises the stream (the march runs in every distillation step)
+        params = torch.empty(8, dtype=dt, device=dev)
+        params[:6].copy_(a)
+        params[6:7].fill_(float(step))
+        params[7:8].fill_(float(eps))
         if occupancy is None:
             occ = torch.zeros((1, 1, 1), dtype=torch.uint8, device=dev)
             use = 0

@@ -125,14 +125,35 @@ def load_env_map(path, n_samples: int = 64, intensity=1.0) -> Light:
     path = Path(path)
     if not path.is_file():
         raise GridNerfError(f"{path}: environment map not found")
-    if path.suffix.lower() == ".hdr":
-        img = read_hdr(path)
-    else:
-        import imageio.v3 as iio
+    if n_samples < 1:
+        raise GridNerfError(f"{path}: need at least one environment sample, not {n_samples}")
+    try:
+        if path.suffix.lower() == ".hdr":
+            img = read_hdr(path)
+        else:
+            import warnings
 
-        raw = np.asarray(iio.imread(path))
-        img = raw[..., :3].astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0)
-        img = np.where(img <= 0.04045, img / 12.92, ((img + 0.055) / 1.055) ** 2.4).astype(np.float32)
+            import imageio.v3 as iio
+
+            with warnings.catch_warnings():  # imageio's plugin probing warns about legacy plugins
+                warnings.simplefilter("ignore")
+                raw = np.asarray(iio.imread(path))
+            if raw.ndim == 2:  # grayscale
+                raw = raw[..., None]
+            if raw.ndim != 3 or raw.shape[0] < 1 or raw.shape[1] < 1:
+                raise ValueError(f"image of shape {raw.shape}")
+            if raw.shape[2] < 3:  # gray (+ alpha): the gray channel for r, g, b
+                raw = np.repeat(raw[..., :1], 3, axis=2)
+            scale = float(np.iinfo(raw.dtype).max) if np.issubdtype(raw.dtype, np.integer) else 1.0
+            img = raw[..., :3].astype(np.float32) / scale
+            img = np.where(img <= 0.04045, img / 12.92, ((img + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    except GridNerfError:
+        raise
+    except Exception as e:  # noqa: BLE001 - imageio and the .hdr parser raise many types for a bad file
+        msg = " ".join(str(e).split())[:120]
+        raise GridNerfError(f"{path}: not a readable environment map ({type(e).__name__}: {msg})") from None
+    if not np.isfinite(img).all() or (img < 0).any():
+        raise GridNerfError(f"{path}: environment map has negative or non-finite values")
     dirs = fibonacci_directions(n_samples)
     h, w = img.shape[:2]
     theta = torch.arccos(dirs[:, 2].clamp(-1, 1))
@@ -146,14 +167,17 @@ def load_env_map(path, n_samples: int = 64, intensity=1.0) -> Light:
 def parse_light(spec: str, intensity=1.0, env_samples: int = 64) -> Light:
     """'dir:THETA,PHI' (degrees) | 'point:X,Y,Z' | 'env:FILE.hdr|png'."""
     kind, _, rest = spec.partition(":")
-    try:
-        if kind == "dir":
-            theta, phi = (float(v) for v in rest.split(","))
-            return directional_light(theta, phi, intensity)
-        if kind == "point":
-            return point_light([float(v) for v in rest.split(",")], intensity)
-    except ValueError:
-        raise GridNerfError(f"--light {spec!r}: expected dir:THETA,PHI or point:X,Y,Z with numbers") from None
+    kind = kind.strip().lower()
+    if kind in ("dir", "point"):
+        want = 2 if kind == "dir" else 3
+        try:
+            vals = [float(v) for v in rest.split(",")]
+        except ValueError:
+            vals = []
+        if len(vals) != want or not all(math.isfinite(v) for v in vals):
+            form = "dir:THETA,PHI (degrees)" if kind == "dir" else "point:X,Y,Z"
+            raise GridNerfError(f"--light {spec!r}: expected {form} with {want} finite numbers")
+        return directional_light(*vals, intensity) if kind == "dir" else point_light(vals, intensity)
     if kind == "env" and rest:
         return load_env_map(rest, env_samples, intensity)
     raise GridNerfError(f"--light {spec!r}: expected dir:THETA,PHI | point:X,Y,Z | env:FILE.hdr|png")

@@ -16,6 +16,7 @@ from .field import VoxelField, default_step
 from .metrics import psnr, ssim
 from .occupancy import OccupancyGrid, SampleBudget
 from .render import render_rays
+from .visibility import JointDistillation
 
 
 def resolve_device(name: str) -> torch.device:
@@ -57,6 +58,9 @@ class Trainer:
         self.cfg = cfg
         self.device = resolve_device(cfg.train.device)
         torch.manual_seed(cfg.train.seed)
+        if self.device.type == "cuda":
+            # Process-wide switch; the MLP matmuls dominate the uniform (no skipping) step.
+            torch.backends.cuda.matmul.allow_tf32 = cfg.train.tf32
         self.scene = scene if scene is not None else scene_from_config(cfg, self.device)
         self.aabb = self.scene.aabb.to(self.device).float()
         self.background = self.scene.background.to(self.device).float()
@@ -84,6 +88,7 @@ class Trainer:
         self.first_non_finite_step = torch.full((), -1.0, device=self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.train.seed)
         self._build_optimizer()
+        self.visibility = JointDistillation.from_trainer(self)  # [visibility] enabled: the head, else None
 
     def _resolution_schedule(self) -> list[tuple[int, int]]:
         """[(step, resolution)]: geometric growth from initial_resolution to resolution."""
@@ -161,6 +166,8 @@ class Trainer:
         self.reduce_gradients()
         self._guard_non_finite(loss)
         self.optimizer.step()
+        if self.visibility is not None:  # joint distillation: stop-gradient, its own optimiser and RNG
+            self.visibility.after_step(self, o, d, out)
         self.global_step += 1
         self._apply_lr()
         return loss.detach()

@@ -49,6 +49,10 @@ class VisibilityHead(nn.Module):
         self.pos_freqs = pos_freqs
         self.grid = nn.Parameter(torch.empty(resolution, resolution, resolution, feat_dim)
                                  .uniform_(-init_scale, init_scale))
+        # voxels per unit of the normalised box, as a buffer: a torch.tensor(..., device=cuda) built in
+        # forward() would be a host-to-device copy, i.e. a stream sync, on every query
+        self.register_buffer("_scale", torch.tensor(self.grid.shape[:3], dtype=torch.float32) - 1,
+                             persistent=False)
         n_in = feat_dim + 3 * (1 + 2 * dir_freqs) + 3 * (1 + 2 * pos_freqs)
         mods, width = [], n_in
         for _ in range(layers):
@@ -69,8 +73,7 @@ class VisibilityHead(nn.Module):
         w = w.float()
         lo, hi = self.aabb[0], self.aabb[1]
         unit = (x - lo) / (hi - lo)  # 0..1 across the box
-        scale = torch.tensor(self.resolution, dtype=x.dtype, device=x.device) - 1
-        feats = ops.trilinear(self.grid, (unit * scale).contiguous())
+        feats = ops.trilinear(self.grid, (unit * self._scale).contiguous())
         h = self.mlp(torch.cat([feats, fourier_encode(w, self.dir_freqs),
                                 fourier_encode(2.0 * unit - 1.0, self.pos_freqs)], -1))
         vis = torch.sigmoid(h[:, 0])
@@ -86,11 +89,17 @@ def sample_directions(n: int, device, generator: torch.Generator | None = None, 
     return v / torch.linalg.norm(v, dim=-1, keepdim=True).clamp(min=1e-12)
 
 
+def _safe_probs(p: torch.Tensor) -> torch.Tensor:
+    """Non-negative finite float copy of p (NaN/inf -> 0): torch.multinomial on CUDA fails with a
+    device-side assert (a dead context) on a NaN or negative entry, e.g. after a non-finite step."""
+    return torch.nan_to_num(p.detach().float(), nan=0.0, posinf=0.0, neginf=0.0).clamp(min=0.0)
+
+
 def points_from_weights(positions: torch.Tensor, weights: torch.Tensor, n: int, jitter: float = 0.0,
                         generator: torch.Generator | None = None) -> torch.Tensor:
     """n points drawn from packed camera-ray samples [S, 3] with probability ~ their weights [S]
     (no host sync), plus a Gaussian jitter of std `jitter`."""
-    probs = weights.detach().float().clamp(min=0.0) + 1e-12
+    probs = _safe_probs(weights) + 1e-12
     idx = torch.multinomial(probs, n, replacement=True, generator=generator)
     p = positions.detach()[idx]
     if jitter > 0:
@@ -102,8 +111,8 @@ def points_from_rays(rays_o: torch.Tensor, rays_d: torch.Tensor, depth: torch.Te
                      n: int, jitter: float = 0.0, generator: torch.Generator | None = None) -> torch.Tensor:
     """n points near the surfaces seen by camera rays: the expected termination point o + d D / alpha of
     rays chosen with probability ~ alpha (their total weight), jittered along the ray by N(0, jitter)."""
-    a = opacity.detach().float()
-    idx = torch.multinomial(a.clamp(min=0.0) + 1e-12, n, replacement=True, generator=generator)
+    a = _safe_probs(opacity)
+    idx = torch.multinomial(a + 1e-12, n, replacement=True, generator=generator)
     t = depth.detach()[idx] / a[idx].clamp(min=1e-6)
     if jitter > 0:
         t = t + jitter * torch.randn(t.shape, device=t.device, generator=generator, dtype=t.dtype)
@@ -118,14 +127,12 @@ def points_in_occupied(occupancy: torch.Tensor, aabb: torch.Tensor, n: int,
     dev = occupancy.device
     probs = (occupancy.reshape(-1) != 0).float() + 1e-12
     cell = torch.multinomial(probs, n, replacement=True, generator=generator)
-    cx = cell // (q[1] * q[2])
-    cy = (cell // q[2]) % q[1]
-    cz = cell % q[2]
-    idx = torch.stack([cx, cy, cz], -1).float()
     u = torch.rand(n, 3, device=dev, generator=generator)
+    # fractions of the box per axis, with python-number divisors (no host-to-device copy)
+    frac = torch.stack([(cell // (q[1] * q[2]) + u[:, 0]) / q[0], ((cell // q[2]) % q[1] + u[:, 1]) / q[1],
+                        (cell % q[2] + u[:, 2]) / q[2]], -1)
     lo, hi = aabb[0].to(dev).float(), aabb[1].to(dev).float()
-    size = (hi - lo) / torch.tensor(q, device=dev, dtype=torch.float32)
-    return lo + (idx + u) * size
+    return lo + frac * (hi - lo)
 
 
 # ----------------------------------------------------------------------------------------- distillation
@@ -177,10 +184,11 @@ def distill_targets(grid: MarchGrid, x: torch.Tensor, w: torch.Tensor):
 def distill_loss(head: VisibilityHead, grid: MarchGrid, x: torch.Tensor, w: torch.Tensor,
                  depth_weight: float = 1.0):
     """MSE on V plus MSE on D in units of the box diagonal; targets under no_grad (the field gets no
-    gradient from this loss). Returns (loss, predicted V, predicted D, target V, target D)."""
+    gradient from this loss). x, w [N, 3]. Returns (loss, predicted V, predicted D, target V, target D),
+    each [N] but the 0-d loss; no host sync (the diagonal stays a device tensor)."""
     v_t, d_t = distill_targets(grid, x, w)
     v, d = head(x, w)
-    diag = float(torch.linalg.norm(grid.aabb[1] - grid.aabb[0]))
+    diag = torch.linalg.norm(grid.aabb[1] - grid.aabb[0]).to(d.dtype)
     loss = torch.mean((v - v_t) ** 2) + depth_weight * torch.mean(((d - d_t) / diag) ** 2)
     return loss, v, d, v_t, d_t
 
@@ -190,13 +198,16 @@ class Distiller:
 
     Points: a fraction `uniform_fraction` uniform in occupied cells, the rest near surfaces (from the
     camera rays of the current batch when given, else from the occupied cells too); directions uniform
-    on the sphere. The snapshot is refreshed every `refresh_every` steps (0 = never).
+    on the sphere. The snapshot is refreshed from `field` every `refresh_every` steps (0 = never).
+    Randomness comes from `generator` only (None: torch's global generator).
     """
 
     def __init__(self, head: VisibilityHead, field=None, grid: MarchGrid | None = None, lr: float = 5e-3,
                  lr_grid: float = 0.05, weight: float = 1.0, batch: int = 8192, uniform_fraction: float = 0.25,
                  grid_resolution=None, refresh_every: int = 64, jitter: float | None = None,
                  generator: torch.Generator | None = None):
+        if field is None and grid is None:
+            raise ValueError("Distiller needs a field or a MarchGrid")
         self.head = head
         self.field = field
         self.grid_resolution = grid_resolution
@@ -205,44 +216,75 @@ class Distiller:
         self.batch = batch
         self.uniform_fraction = uniform_fraction
         self.refresh_every = refresh_every
-        aabb = head.aabb
         self.jitter = jitter if jitter is not None else 2.0 * self.grid.step
         self.generator = generator
+        # fused: one kernel per step, and it honours `found_inf` (the non-finite skip below) on device
         self.optimizer = torch.optim.Adam([
             {"params": [head.grid], "lr": lr_grid},
             {"params": list(head.mlp.parameters()), "lr": lr},
-        ], betas=(0.9, 0.99), eps=1e-15)
+        ], betas=(0.9, 0.99), eps=1e-15, fused=True)
         self.steps = 0
-        self._aabb = aabb
+        self.non_finite = torch.zeros((), device=head.grid.device)  # skipped steps (a device counter)
 
     def refresh(self):
-        if self.field is not None:
-            self.grid = MarchGrid.from_field(self.field, self.grid_resolution, step=self.grid.step,
-                                             eps=self.grid.eps)
+        """Re-sample the snapshot from the field (one density-grid pass). With grid_resolution None the
+        lattice follows the field's resolution, and the march step (half a voxel) with it."""
+        if self.field is None:
+            return
+        same = self.grid_resolution is not None or tuple(self.grid.density.shape) == tuple(self.field.resolution)
+        self.grid = MarchGrid.from_field(self.field, self.grid_resolution, step=self.grid.step if same else None,
+                                         eps=self.grid.eps)
 
     def sample(self, rays=None):
+        """(x [B, 3] inside the box, w [B, 3] unit) for one step; rays as in step()."""
         n_uni = int(round(self.batch * self.uniform_fraction)) if rays is not None else self.batch
         parts = [points_in_occupied(self.grid.occupancy, self.grid.aabb, n_uni, self.generator)]
         if rays is not None and self.batch - n_uni > 0:
             o, d, depth, opacity = rays
             parts.append(points_from_rays(o, d, depth, opacity, self.batch - n_uni, self.jitter, self.generator))
         x = torch.cat(parts).float()
+        # a NaN point (from a non-finite render) would index the head's grid out of bounds
+        x = torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
         lo, hi = self.grid.aabb[0], self.grid.aabb[1]
         x = torch.minimum(torch.maximum(x, lo), hi)
         w = sample_directions(x.shape[0], x.device, self.generator)
         return x, w
 
     def step(self, rays=None) -> torch.Tensor:
-        """rays: None or (origins, dirs, depth, opacity) of the current camera batch."""
+        """One step; rays: None or (origins [R, 3], dirs [R, 3], depth [R], opacity [R]) of the current
+        camera batch. Returns the weighted loss (0-d device tensor). No host sync (but a refresh step
+        samples the field's density grid); a non-finite loss or gradient skips the update on device."""
         if self.refresh_every and self.steps and self.steps % self.refresh_every == 0:
             self.refresh()
         x, w = self.sample(rays)
         loss = self.weight * distill_loss(self.head, self.grid, x, w)[0]
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        grads = [p.grad for p in self.head.parameters() if p.grad is not None]
+        found = (~torch.isfinite(loss)).float().reshape(())
+        torch._amp_foreach_non_finite_check_and_unscale_(grads, found, torch.ones((), device=loss.device))
+        self.optimizer.found_inf = found
         self.optimizer.step()
+        self.non_finite += found
         self.steps += 1
         return loss.detach()
+
+    def state_dict(self) -> dict:
+        """Optimiser, step count, non-finite counter and the density snapshot (not the head's parameters
+        nor the generator: their owner saves those)."""
+        g = self.grid
+        return {"optimizer": self.optimizer.state_dict(), "steps": int(self.steps), "non_finite": self.non_finite,
+                "grid": {"density": g.density, "occupancy": g.occupancy, "aabb": g.aabb, "step": float(g.step),
+                         "eps": float(g.eps)}}
+
+    def load_state_dict(self, state: dict) -> None:
+        dev = self.head.grid.device
+        g = state["grid"]
+        self.grid = MarchGrid(g["density"].to(dev), g["occupancy"].to(dev), g["aabb"].to(dev), float(g["step"]),
+                              float(g["eps"]))
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.steps = int(state["steps"])
+        self.non_finite = state["non_finite"].to(dev).reshape(()).clone()
 
 
 @torch.no_grad()
@@ -268,44 +310,91 @@ def head_from_config(vc, aabb: torch.Tensor) -> VisibilityHead:
     return VisibilityHead(aabb, vc.resolution, vc.feat_dim, vc.hidden, vc.layers, vc.dir_freqs, vc.pos_freqs)
 
 
+SEED_OFFSET = 7919  # the head's seed is train.seed + this: its own stream, apart from the Trainer's
+
+
+def seeded_head(vc, aabb: torch.Tensor, seed: int) -> VisibilityHead:
+    """head_from_config initialised from `seed` on a forked CPU RNG (torch's global streams untouched),
+    then moved to aabb's device."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        head = head_from_config(vc, aabb.detach().cpu())
+    return head.to(aabb.device)
+
+
 class JointDistillation:
     """The Trainer hook for joint distillation ([visibility] enabled = true).
 
     Wire-up in Trainer: in __init__, `self.visibility = JointDistillation.from_trainer(self)` (None unless
-    enabled); at the end of step(), after the field's optimiser step,
+    enabled); in step(), right after the field's optimiser step,
     `if self.visibility is not None: self.visibility.after_step(self, o, d, out)`.
     The head has its own optimiser; its targets are stop-gradient, so the field's update is unchanged.
+    Its initial weights and its samples come from its own seed (CPU RNG forked for the init, a private
+    generator for the samples), so enabling it leaves the Trainer's random streams where they were.
+    Checkpoints carry state_dict() (head, optimiser, snapshot, generator): a resumed run continues it.
     """
 
-    def __init__(self, vc, field, aabb: torch.Tensor, generator: torch.Generator | None = None):
+    def __init__(self, vc, field, aabb: torch.Tensor, generator: torch.Generator | None = None, seed: int = 0):
         self.cfg = vc
-        self.head = head_from_config(vc, aabb).to(aabb.device)
+        self.head = seeded_head(vc, aabb, seed)
         self.field = field
-        self.generator = generator
+        self.generator = generator if generator is not None else \
+            torch.Generator(device=aabb.device).manual_seed(seed)
         self.distiller: Distiller | None = None
+        self.last_loss: torch.Tensor | None = None
 
     @staticmethod
     def from_trainer(trainer) -> "JointDistillation | None":
         vc = getattr(trainer.cfg, "visibility", None)
         if vc is None or not vc.enabled:
             return None
-        return JointDistillation(vc, trainer.field, trainer.aabb)
+        return JointDistillation(vc, trainer.field, trainer.aabb, seed=trainer.cfg.train.seed + SEED_OFFSET)
+
+    @property
+    def steps(self) -> int:
+        """Distillation steps so far."""
+        return self.distiller.steps if self.distiller is not None else 0
+
+    def _make_distiller(self, field, grid: MarchGrid | None = None) -> Distiller:
+        vc = self.cfg
+        return Distiller(self.head, field=field, grid=grid, lr=vc.lr, lr_grid=vc.lr_grid, weight=vc.weight,
+                         batch=vc.batch, uniform_fraction=vc.uniform_fraction,
+                         grid_resolution=vc.grid_resolution or None, refresh_every=vc.refresh_every,
+                         generator=self.generator)
 
     def after_step(self, trainer, rays_o, rays_d, out) -> torch.Tensor | None:
+        """After the optimiser step of field step `trainer.global_step` (0-based, not yet incremented):
+        one distillation step once step >= warmup_steps, every `every` steps, on the batch's rays
+        (rays_o, rays_d [R, 3]) and render `out` (depth, opacity [R]). Returns its loss (a device
+        tensor) or None. The first one snapshots the density grid (a host sync, once)."""
         vc = self.cfg
         step = trainer.global_step
         if step < vc.warmup_steps or (vc.every > 1 and step % vc.every):
             return None
         if self.distiller is None:
-            self.distiller = Distiller(self.head, field=trainer.field, lr=vc.lr, lr_grid=vc.lr_grid,
-                                       weight=vc.weight, batch=vc.batch, uniform_fraction=vc.uniform_fraction,
-                                       grid_resolution=vc.grid_resolution or None,
-                                       refresh_every=vc.refresh_every, generator=self.generator)
-        self.distiller.field = trainer.field  # the grid may have been upsampled (a new Parameter)
-        return self.distiller.step((rays_o, rays_d, out.depth, out.opacity))
+            self.distiller = self._make_distiller(trainer.field)
+        self.distiller.field = trainer.field
+        self.last_loss = self.distiller.step((rays_o, rays_d, out.depth, out.opacity))
+        return self.last_loss
 
     def state_dict(self) -> dict:
-        return {"head": self.head.state_dict(), "steps": self.distiller.steps if self.distiller else 0}
+        return {"head": self.head.state_dict(), "generator": self.generator.get_state(),
+                "distiller": self.distiller.state_dict() if self.distiller is not None else None}
+
+    def load_state_dict(self, state: dict, field=None, rng: bool = True) -> None:
+        """Restore state_dict(); rng=False keeps this generator (e.g. a checkpoint from another device type)."""
+        self.head.load_state_dict(state["head"])
+        if field is not None:
+            self.field = field
+        ds = state.get("distiller")
+        self.distiller = None
+        if ds is not None:
+            g = ds["grid"]
+            grid = MarchGrid(g["density"], g["occupancy"], g["aabb"], float(g["step"]), float(g["eps"]))
+            self.distiller = self._make_distiller(self.field, grid)
+            self.distiller.load_state_dict(ds)
+        if rng and state.get("generator") is not None:
+            self.generator.set_state(state["generator"].cpu())
 
 
 def save_head(head: VisibilityHead, vc, path, extra: dict | None = None) -> None:
@@ -323,18 +412,30 @@ def save_head(head: VisibilityHead, vc, path, extra: dict | None = None) -> None
 
 
 def load_head(path, aabb: torch.Tensor, device="cpu") -> VisibilityHead:
+    """The head saved by save_head at path (its own config decides the architecture); a missing or foreign
+    file -> CheckpointError with a one-line message."""
+    import warnings
+
     from .config import VisibilityConfig
     from .errors import CheckpointError
 
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            state = torch.load(path, map_location=device, weights_only=True)
     except FileNotFoundError:
-        raise CheckpointError(f"{path}: no visibility head (run `gridnerf distill RUN` first)") from None
+        raise CheckpointError(f"{path}: no visibility head (run `gridnerf distill RUN` or train with "
+                              f"[visibility] enabled = true; or relight with --visibility march)") from None
     except Exception as e:  # noqa: BLE001
         raise CheckpointError(f"{path}: not a readable visibility head ({type(e).__name__})") from None
-    if not isinstance(state, dict) or state.get("format") != "gridnerf-visibility":
+    if not isinstance(state, dict) or state.get("format") != "gridnerf-visibility" \
+            or not isinstance(state.get("config"), dict) or not isinstance(state.get("head"), dict):
         raise CheckpointError(f"{path}: not a gridnerf visibility head")
     known = {k: v for k, v in state["config"].items() if k in VisibilityConfig.__dataclass_fields__}
-    head = head_from_config(VisibilityConfig(**known), aabb).to(device)
-    head.load_state_dict(state["head"])
+    try:
+        head = head_from_config(VisibilityConfig(**known), aabb).to(device)
+        head.load_state_dict(state["head"])
+    except (RuntimeError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: visibility head does not match its stored config "
+                              f"({' '.join(str(e).split())[:160]})") from None
     return head

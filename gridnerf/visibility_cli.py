@@ -1,8 +1,16 @@
-"""`gridnerf distill RUN` (post-hoc visibility head) and `gridnerf relight RUN --light ...`."""
+"""`gridnerf distill RUN` (post-hoc visibility head) and `gridnerf relight RUN --light ...`, and the
+end-of-training save of a jointly distilled head (`save_joint_head`, called by `gridnerf train`).
+
+Both commands find the head at RUN/visibility.pt (visibility.save_head / load_head); its accuracy
+against a march of the run's density grid goes to RUN/visibility.json.
+"""
 from __future__ import annotations
 
 import dataclasses
 import time
+
+HEAD_FILE = "visibility.pt"
+STATS_FILE = "visibility.json"
 
 
 def register(sub) -> None:
@@ -19,7 +27,8 @@ def register(sub) -> None:
     p = sub.add_parser("relight", help="render a run under a new light -> RUN/renders/relight/*.png [+ mp4]")
     p.add_argument("run", metavar="RUN")
     p.add_argument("--light", required=True, metavar="SPEC", help="dir:THETA,PHI | point:X,Y,Z | env:FILE.hdr|png")
-    p.add_argument("--visibility", choices=("head", "march"), default="head")
+    p.add_argument("--visibility", choices=("head", "march"), default="head",
+                   help="shadows from RUN/visibility.pt (head) or by marching the density grid (march)")
     p.add_argument("--intensity", type=float, default=1.0)
     p.add_argument("--ambient", type=float, default=0.1)
     p.add_argument("--env-samples", type=int, default=64, metavar="K")
@@ -33,8 +42,15 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_relight)
 
 
+def _at_least(name: str, value, low) -> None:
+    from .errors import ConfigError
+
+    if value < low:
+        raise ConfigError(f"{name} must be >= {low}, not {value}")
+
+
 def _surface_rays(trainer, n: int):
-    """n random training rays rendered with no background: (o, d, depth, opacity)."""
+    """n random training rays rendered with no background: (o, d [n, 3], depth, opacity [n])."""
     import torch
 
     from .render import render_rays
@@ -46,14 +62,37 @@ def _surface_rays(trainer, n: int):
     return o, d, out.depth, out.opacity
 
 
+def held_out_stats(head, grid, rays, pairs: int, jitter: float, generator) -> dict:
+    """evaluate_head on `pairs` (x, w): x near the surfaces seen by `rays` (o, d, depth, opacity), w
+    uniform on the sphere; all randomness from `generator`."""
+    import torch
+
+    from .visibility import evaluate_head, points_from_rays, sample_directions
+
+    x = points_from_rays(*rays, pairs, jitter, generator)
+    x = torch.minimum(torch.maximum(x, grid.aabb[0]), grid.aabb[1])
+    w = sample_directions(x.shape[0], x.device, generator)
+    return evaluate_head(head, grid, x, w)
+
+
+def _summary(stats: dict, seconds: float | None, path) -> str:
+    took = f" ({seconds:.1f} s)" if seconds is not None else ""
+    return (f"visibility head: mean |dV| {stats['mean_abs_v']:.4f}, median |dD| {stats['median_abs_d_voxels']:.3f} "
+            f"voxels on {stats['n']} held-out pairs{took} -> {path}")
+
+
 def cmd_distill(args) -> int:
     import torch
 
     from .cli import load_run
     from .rundir import RunDir
-    from .visibility import (Distiller, MarchGrid, evaluate_head, head_from_config, points_from_rays,
-                             sample_directions, save_head)
+    from .visibility import SEED_OFFSET, Distiller, MarchGrid, save_head, seeded_head
 
+    _at_least("--steps", args.steps, 1)
+    _at_least("--batch", args.batch, 0)
+    _at_least("--eval-pairs", args.eval_pairs, 1)
+    if args.grid_resolution:
+        _at_least("--grid-resolution", args.grid_resolution, 2)
     run = RunDir(args.run)
     trainer = load_run(run, args.device)
     vc = trainer.cfg.visibility
@@ -62,30 +101,83 @@ def cmd_distill(args) -> int:
     if args.grid_resolution:
         vc = dataclasses.replace(vc, grid_resolution=args.grid_resolution)
     field = trainer.field.eval()
+    dev = trainer.device
+    seed = trainer.cfg.train.seed + SEED_OFFSET
     t0 = time.perf_counter()
     grid = MarchGrid.from_field(field, vc.grid_resolution or None)
-    head = head_from_config(vc, trainer.aabb).to(trainer.device)
+    head = seeded_head(vc, trainer.aabb, seed)
+    gen = torch.Generator(device=dev).manual_seed(seed + 1)
     dist = Distiller(head, grid=grid, lr=vc.lr, lr_grid=vc.lr_grid, batch=vc.batch,
-                     uniform_fraction=vc.uniform_fraction, refresh_every=0)
+                     uniform_fraction=vc.uniform_fraction, refresh_every=0,
+                     generator=torch.Generator(device=dev).manual_seed(seed))
     rays = _surface_rays(trainer, 1 << 16)
-    gen = torch.Generator(device=trainer.device).manual_seed(trainer.cfg.train.seed + 7)
     for i in range(args.steps):
-        idx = torch.randint(0, rays[0].shape[0], (vc.batch,), device=trainer.device, generator=gen)
+        idx = torch.randint(0, rays[0].shape[0], (vc.batch,), device=dev, generator=gen)
         loss = dist.step(tuple(r[idx] for r in rays))
-        if (i + 1) % 500 == 0:
+        if (i + 1) % 500 == 0 and i + 1 < args.steps:
             print(f"distill {i + 1}/{args.steps} loss {float(loss):.3e}", flush=True)
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
     seconds = time.perf_counter() - t0
-    held = _surface_rays(trainer, 1 << 15)
-    x = points_from_rays(*held, args.eval_pairs, dist.jitter, gen)
-    x = torch.minimum(torch.maximum(x, grid.aabb[0]), grid.aabb[1])
-    w = sample_directions(x.shape[0], x.device, gen)
-    stats = evaluate_head(head, grid, x, w)
-    stats.update(steps=args.steps, distill_seconds=seconds)
-    save_head(head, vc, run.path / "visibility.pt", stats)
-    run.write_json("visibility.json", stats)
-    print(f"visibility head: mean |dV| {stats['mean_abs_v']:.4f}, median |dD| {stats['median_abs_d_voxels']:.3f} "
-          f"voxels ({seconds:.1f} s) -> {run.path / 'visibility.pt'}")
+    stats = held_out_stats(head, grid, _surface_rays(trainer, 1 << 15), args.eval_pairs, dist.jitter, gen)
+    stats.update(steps=args.steps, distill_seconds=seconds, source="distill", final_loss=float(loss),
+                 non_finite_steps=int(dist.non_finite))
+    save_head(head, vc, run.path / HEAD_FILE, stats)
+    run.write_json(STATS_FILE, stats)
+    print(_summary(stats, seconds, run.path / HEAD_FILE))
     return 0
+
+
+def save_joint_head(trainer, run, pairs: int = 1 << 15, n_rays: int = 1 << 14) -> str | None:
+    """End of `gridnerf train` with [visibility] enabled: write the jointly distilled head to RUN/visibility.pt
+    (where `gridnerf relight` looks) and its error against a march of the final density grid on `pairs`
+    held-out pairs to RUN/visibility.json. Returns a one-line summary (None when joint distillation is
+    off). The Trainer's generator is left as it was."""
+    import torch
+
+    from .visibility import SEED_OFFSET, MarchGrid, save_head
+
+    jd = getattr(trainer, "visibility", None)
+    if jd is None:
+        return None
+    vc = jd.cfg
+    if jd.steps == 0:
+        note = (f"visibility head not trained (warm-up {vc.warmup_steps} steps, trained to step "
+                f"{trainer.global_step}); no {HEAD_FILE} written (run `gridnerf distill {run.path}`)")
+        run.log(note)
+        return note
+    grid = MarchGrid.from_field(trainer.field, vc.grid_resolution or None)
+    g_state = trainer.generator.get_state()
+    try:
+        rays = _surface_rays(trainer, n_rays)
+    finally:
+        trainer.generator.set_state(g_state)
+    gen = torch.Generator(device=trainer.device).manual_seed(trainer.cfg.train.seed + SEED_OFFSET + 2)
+    stats = held_out_stats(jd.head, grid, rays, pairs, 2.0 * grid.step, gen)
+    stats.update(steps=jd.steps, source="joint", trained_to_step=int(trainer.global_step),
+                 non_finite_steps=int(jd.distiller.non_finite))
+    save_head(jd.head, vc, run.path / HEAD_FILE, stats)
+    run.write_json(STATS_FILE, stats)
+    line = _summary(stats, None, run.path / HEAD_FILE).replace("visibility head:",
+                                                                f"visibility head ({jd.steps} joint steps):")
+    run.log(line)
+    return line
+
+
+def _write_video(path, frames, fps, out_dir) -> None:
+    """cli.write_video, with a missing or failing ffmpeg as one GridNerfError line."""
+    from .cli import write_video
+    from .errors import GridNerfError
+
+    try:
+        write_video(path, frames, fps)
+    except ImportError:
+        raise GridNerfError(f"{path}: cannot write the mp4: imageio-ffmpeg is not installed (pip install "
+                            f"imageio-ffmpeg); the {len(frames)} frames are in {out_dir} as PNGs") from None
+    except (RuntimeError, BrokenPipeError) as e:
+        msg = " ".join(str(e).split())[:160] or type(e).__name__
+        raise GridNerfError(f"{path}: ffmpeg could not write the mp4 ({msg}); the {len(frames)} frames are in "
+                            f"{out_dir} as PNGs") from None
 
 
 def cmd_relight(args) -> int:
@@ -94,29 +186,41 @@ def cmd_relight(args) -> int:
     import torch
 
     from .checkpoint import atomic_write_bytes
-    from .cli import load_run, write_video
+    from .cli import load_run
     from .errors import GridNerfError
-    from .relight import (head_visibility, light_orbit, march_visibility, parse_light, relight_view)
+    from .relight import head_visibility, light_orbit, march_visibility, parse_light, relight_view
     from .rundir import RunDir
     from .visibility import MarchGrid, load_head
 
-    run = RunDir(args.run)
-    trainer = load_run(run, args.device)
-    field = trainer.field.eval()
+    for name, value, low in (("--intensity", args.intensity, 0.0), ("--ambient", args.ambient, 0.0),
+                             ("--env-samples", args.env_samples, 1), ("--indirect", args.indirect, 0),
+                             ("--max-views", args.max_views, 0), ("--orbit-light", args.orbit_light, 0),
+                             ("--fps", args.fps, 1)):
+        _at_least(name, value, low)
+    # bad input first, before the (slower) run is loaded
     light = parse_light(args.light, args.intensity, args.env_samples)
-    grid = None
-    if args.visibility == "march" or args.indirect:
-        grid = MarchGrid.from_field(field)
+    if args.orbit_light and light.kind != "dir":
+        raise GridNerfError(f"--orbit-light needs a dir:THETA,PHI light, not {args.light!r}")
+    run = RunDir(args.run)
+    run.require_run()
+    head_path = run.path / HEAD_FILE
+    if args.visibility == "head" and not head_path.is_file():
+        raise GridNerfError(f"{head_path}: no visibility head: run `gridnerf distill {run.path}` (or train "
+                            f"with [visibility] enabled = true), or relight with --visibility march")
+    trainer = load_run(run, args.device, training_views=args.split == "train")
+    field = trainer.field.eval()
     if args.visibility == "head":
-        vis = head_visibility(load_head(run.path / "visibility.pt", trainer.aabb, trainer.device).eval())
+        vis = head_visibility(load_head(head_path, trainer.aabb, trainer.device).eval())
     else:
-        vis = march_visibility(grid)
+        vis = march_visibility(MarchGrid.from_field(field, trainer.cfg.visibility.grid_resolution or None))
     split = getattr(trainer.scene, args.split, None)
     if split is None or len(split) == 0:
-        raise GridNerfError(f"the scene has no '{args.split}' split")
+        raise GridNerfError(f"{trainer.cfg.scene.source}: the scene has no '{args.split}' split")
     h = float(field.voxel_size().max())
+    gen = torch.Generator(device=trainer.device).manual_seed(trainer.cfg.train.seed)  # indirect directions
     kw = dict(normal_h=h, bias=2.0 * h, ambient=args.ambient, background=trainer.background,
-              estimator=trainer.estimator, indirect_samples=args.indirect, chunk=trainer.cfg.render.chunk)
+              estimator=trainer.estimator, indirect_samples=args.indirect, chunk=trainer.cfg.render.chunk,
+              generator=gen)
     out_dir = run.renders / "relight"
     out_dir.mkdir(parents=True, exist_ok=True)
     cams = split.cameras
@@ -127,22 +231,25 @@ def cmd_relight(args) -> int:
                            trainer.aabb, trainer.eval_step_size, lt, vis, **kw)
         return (img.cpu().numpy() * 255 + 0.5).astype(np.uint8)
 
+    def write_png(name, img):
+        atomic_write_bytes(out_dir / f"{name}.png", iio.imwrite("<bytes>", img, extension=".png"))
+
     if args.orbit_light:
-        if light.kind != "dir":
-            raise GridNerfError("--orbit-light needs a dir:THETA,PHI light")
         theta = float(torch.rad2deg(torch.arccos(light.direction[2].clamp(-1, 1))))
-        frames = [render(0, lt) for lt in light_orbit(theta, args.orbit_light, args.intensity)]
-        for k, f in enumerate(frames):
-            atomic_write_bytes(out_dir / f"orbit_{k:03d}.png", iio.imwrite("<bytes>", f, extension=".png"))
-        write_video(out_dir / "light_orbit.mp4", frames, args.fps)
-        print(f"wrote {len(frames)} frames and {out_dir / 'light_orbit.mp4'}")
+        frames = []
+        for k, lt in enumerate(light_orbit(theta, args.orbit_light, args.intensity)):
+            frames.append(render(0, lt))
+            write_png(f"light_orbit_{k:03d}", frames[-1])
+        video = out_dir / "light_orbit.mp4"
+        _write_video(video, frames, args.fps, out_dir)
+        print(f"relit view 0 of {args.split} under {len(frames)} light directions ({args.visibility} visibility) "
+              f"-> {out_dir}/light_orbit_*.png, {video}")
         return 0
     n = len(split) if not args.max_views else min(args.max_views, len(split))
     for i in range(n):
-        name = split.names[i] if split.names else f"{i:03d}"
-        atomic_write_bytes(out_dir / f"{name}.png", iio.imwrite("<bytes>", render(i, light), extension=".png"))
-    print(f"wrote {n} relit views to {out_dir}")
+        write_png(split.names[i] if split.names else f"{args.split}_{i:03d}", render(i, light))
+    print(f"relit {n} {args.split} views under {args.light} ({args.visibility} visibility) -> {out_dir}")
     return 0
 
 
-__all__ = ["register", "cmd_distill", "cmd_relight"]
+__all__ = ["register", "cmd_distill", "cmd_relight", "save_joint_head", "held_out_stats"]
