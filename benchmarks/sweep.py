@@ -1,0 +1,114 @@
+"""Tune a preset on the GPU machine in one call: time-to-PSNR of several override sets, plus a step profile.
+
+    python3 -P benchmarks/sweep.py --data /tmp/lego_400 --config lego --budgets 30,60 --eval-views 10 \
+        --variant base: --variant "big:train.batch_rays=16384;occupancy.max_samples=1048576" \
+        --profile 30 --out $OUT/sweep.json
+
+`sweep.py --best SWEEP.json` prints the best variant's overrides (at the last budget) as --set arguments.
+Each --variant is NAME:KEY=VALUE;KEY=VALUE (the keys of `gridnerf train --set`). Results are written to
+--out after every variant, so a call cut off by its time limit keeps what it measured.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+
+def profile_steps(cfg, scene, warmup: int, steps: int) -> dict:
+    """Wall ms per step (synchronised) after `warmup` steps, and the top ops of a torch.profiler trace."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from gridnerf.train import Trainer
+
+    trainer = Trainer(cfg, scene)
+    trainer.train(steps=warmup)
+    trainer._sync()
+    start = time.perf_counter()
+    trainer.train(steps=warmup + steps)
+    trainer._sync()
+    ms = 1e3 * (time.perf_counter() - start) / steps
+    syncs = []
+    if trainer.device.type == "cuda":  # count host-device synchronisations inside step() (want: none)
+        import warnings
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            torch.cuda.set_sync_debug_mode("warn")
+            for _ in range(20):
+                trainer.step()
+            torch.cuda.set_sync_debug_mode("default")
+        syncs = sorted({str(w.message)[:200] for w in caught})
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if trainer.device.type == "cuda" else [])
+    with profile(activities=acts) as prof:
+        trainer.train(steps=trainer.global_step + steps)
+        trainer._sync()
+    sort = "cuda_time_total" if trainer.device.type == "cuda" else "cpu_time_total"
+    table = prof.key_averages().table(sort_by=sort, row_limit=30)
+    cpu_table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25)
+    demand = int(trainer.estimator.demand) if trainer.estimator is not None else -1
+    return {"ms_per_step": ms, "rays": trainer.budget.rays if trainer.budget else cfg.train.batch_rays,
+            "capacity": trainer.estimator.capacity if trainer.estimator is not None else -1,
+            "demand": demand, "syncs": syncs, "table": table, "cpu_table": cpu_table}
+
+
+def main(argv=None) -> int:
+    from gridnerf.bench import device_name, time_to_psnr
+    from gridnerf.configfile import resolve_config, validate
+    from gridnerf.train import resolve_device, scene_from_config
+
+    if argv is None:
+        import sys
+
+        argv = sys.argv[1:]
+    if argv[:1] == ["--best"]:  # --best SWEEP.json: the winner's overrides as `--set K=V` arguments
+        variants = json.loads(Path(argv[1]).read_text())["variants"]
+        best = max(variants.values(), key=lambda v: v["points"][-1]["psnr"])
+        print(" ".join(f"--set {s}" for s in best["sets"]))
+        return 0
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True)
+    p.add_argument("--config", default="lego")
+    p.add_argument("--budgets", default="30,60")
+    p.add_argument("--eval-views", type=int, default=10)
+    p.add_argument("--variant", action="append", default=[], help="NAME:KEY=VALUE;KEY=VALUE")
+    p.add_argument("--profile", type=int, default=0, help="profile this many steps of the first variant")
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+    budgets = [float(b) for b in args.budgets.split(",")]
+    variants = [(v.split(":", 1)[0], [s for s in v.split(":", 1)[1].split(";") if s]) for v in args.variant] \
+        or [("base", [])]
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result = {"date": time.strftime("%Y-%m-%d %H:%M"), "variants": {}}
+    scene = None
+    for i, (name, sets) in enumerate(variants):
+        cfg = resolve_config(args.config, sets + ["train.device=cuda" if torch.cuda.is_available() else
+                                                  "train.device=cpu"], {"scene": {"source": args.data}})
+        validate(cfg)
+        if scene is None:
+            scene = scene_from_config(cfg, resolve_device(cfg.train.device))
+            result["card"] = device_name(resolve_device(cfg.train.device))
+        entry = {"sets": sets}
+        if i == 0 and args.profile:
+            prof = profile_steps(cfg, scene, 300, args.profile)
+            print(prof.pop("table"))
+            print(prof.pop("cpu_table"))
+            entry["profile"] = prof
+            print(f"[{name}] profile: {prof}", flush=True)
+        res = time_to_psnr(cfg, scene, budgets, args.eval_views,
+                           progress=lambda pt: print(f"[{name}] {pt}", flush=True))
+        entry["points"] = res["points"]
+        entry["compile_seconds"] = res["compile_seconds"]
+        result["variants"][name] = entry
+        out.write_text(json.dumps(result, indent=2))
+        del res
+        torch.cuda.empty_cache() if torch.cuda.is_available() else None
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
