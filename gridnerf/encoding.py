@@ -15,7 +15,26 @@ def sh_dim(degree: int) -> int:
 
 
 def sh_encode(d: torch.Tensor, degree: int = 3) -> torch.Tensor:
-    """Real spherical harmonics of unit directions d [N, 3] up to `degree` (0..3) -> [N, (degree+1)^2]."""
+    """Real spherical harmonics of unit directions d [N, 3] up to `degree` (0..3) -> [N, (degree+1)^2].
+
+    One Warp launch (kernels/encoding.py) instead of ~50 elementwise torch ops, which matters in a
+    launch-bound training step; directions that need a gradient take the differentiable torch twin."""
+    if not 0 <= degree <= 3:
+        raise ValueError(f"sh degree must be 0..3, got {degree}")
+    if d.requires_grad and torch.is_grad_enabled():
+        return sh_encode_torch(d, degree)
+    from . import ops
+    from .kernels import encoding as encoding_kernels
+
+    d = d.contiguous()
+    out = ops._alloc((d.shape[0], sh_dim(degree)), d)
+    if d.shape[0]:
+        ops.launch(encoding_kernels.sh_encode, d.shape[0], [d, degree], [out], d.device)
+    return out
+
+
+def sh_encode_torch(d: torch.Tensor, degree: int = 3) -> torch.Tensor:
+    """Twin of sh_encode in plain (differentiable) torch: d [N, 3] -> [N, (degree+1)^2]."""
     if not 0 <= degree <= 3:
         raise ValueError(f"sh degree must be 0..3, got {degree}")
     x, y, z = d.unbind(-1)
