@@ -374,7 +374,7 @@ class OccupancyGrid(nn.Module):
         near, far = ray_aabb_intersect(rays_o, rays_d, self.scene_aabb.to(rays_o))
         box = torch.where(far > near, torch.ceil(far / step - 0.5) - torch.ceil(near / step - 0.5), 0.0).sum()
         self._stats["rays"] += rays_o.shape[0]
-        self._stats["box_samples"] += int(box)
+        self._stats["box_samples"] = self._stats["box_samples"] + box  # a device sum: read in sample_stats()
         self._stats["marched_samples"] += marched
         self._stats["rendered_samples"] += t0.shape[0]
         return ray_idx, t0, t1
@@ -387,6 +387,7 @@ class OccupancyGrid(nn.Module):
         skipped_fraction (of the dense samples in the scene box, skipped as empty), terminated_fraction (of
         the marched samples, dropped by early termination), samples_per_ray (rendered)."""
         s = dict(self._stats)
+        s["box_samples"] = int(s["box_samples"])
         s["skipped_fraction"] = 1.0 - s["marched_samples"] / max(1, s["box_samples"])
         s["terminated_fraction"] = 1.0 - s["rendered_samples"] / max(1, s["marched_samples"])
         s["samples_per_ray"] = s["rendered_samples"] / max(1, s["rays"])
