@@ -122,6 +122,16 @@ def plot(bench: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _train_curve(name, cfg, scene, budgets, eval_views, bench, curves, save, log):
+    """Time-to-PSNR of one variant into bench["time_to_psnr"][name] (saved); returns its trainer."""
+    res = time_to_psnr(cfg, scene, budgets, eval_views, progress=lambda p: log(f"  {name}: {p}"))
+    curves[name] = res["points"]
+    bench[f"compile_seconds_{name}"] = res["compile_seconds"]
+    bench["time_to_psnr"] = curves
+    save()
+    return res["trainer"]
+
+
 def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, render_views: int,
               eval_views: int, trainer=None, log=print, dense_views: int | None = None) -> dict:
     """The whole benchmark; writes out/bench.json (after every stage, so a cut-off run keeps what it
@@ -133,20 +143,12 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
         (out / "bench.json").write_text(json.dumps(bench, indent=2))
 
     curves = {}
+    pending = []  # variants trained after the renders: a run cut off by a time limit keeps those first
     if trainer is None:
-        variants = [("skipping", cfg)]
+        log(f"bench: training (skipping) for budgets {budgets} s")
+        trainer = _train_curve("skipping", cfg, scene, budgets, eval_views, bench, curves, save, log)
         if cfg.occupancy.enabled and compare_dense:
-            variants.append(("no_skipping", replace(cfg, occupancy=replace(cfg.occupancy, enabled=False))))
-        for name, vcfg in variants:
-            log(f"bench: training ({name}) for budgets {budgets} s")
-            res = time_to_psnr(vcfg, scene, budgets, eval_views, progress=lambda p: log(f"  {name}: {p}"))
-            curves[name] = res["points"]
-            bench[f"compile_seconds_{name}"] = res["compile_seconds"]
-            bench["time_to_psnr"] = curves
-            save()
-            if name == "skipping":
-                trainer = res["trainer"]
-        bench["time_to_psnr"] = curves
+            pending.append(("no_skipping", replace(cfg, occupancy=replace(cfg.occupancy, enabled=False))))
     bench["device"] = str(trainer.device)
     bench["card"] = device_name(trainer.device)
     bench["steps"] = trainer.global_step
@@ -164,6 +166,11 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
         k = dense["views"]  # PSNR loss on the views both renderers drew
         bench["psnr_loss"] = (sum(dense["per_view_psnr"][:k]) - sum(acc["per_view_psnr"][:k])) / k
         bench["skipped_fraction"] = 1.0 - acc["samples_per_ray"] / max(dense["samples_per_ray"], 1e-9)
+    save()
+    for name, vcfg in pending:
+        log(f"bench: training ({name}) for budgets {budgets} s")
+        del trainer  # free the first run's memory; its numbers are in `bench`
+        trainer = _train_curve(name, vcfg, scene, budgets, eval_views, bench, curves, save, log)
     save()
     plot(bench, out / "bench.png")
     return bench

@@ -1,0 +1,33 @@
+"""`gridnerf bench`: the bench.json contract of the occupancy issue, on a tiny built-in scene (CPU)."""
+import json
+
+import pytest
+from helpers import assert_error, gridnerf
+
+pytestmark = pytest.mark.usefixtures("one_cli_thread")
+
+
+def test_bench_compare_dense_writes_the_contract(tmp_path):
+    out = tmp_path / "bench"
+    rc, stdout, err = gridnerf("bench", "--scene", "sphere", "--config", "tiny", "--compare-dense",
+                               "--budgets", "1,2", "--render-views", "2", "--dense-views", "1",
+                               "--eval-views", "1", "--device", "cpu", "--out", out)
+    assert rc == 0, err
+    bench = json.loads((out / "bench.json").read_text())
+    for name in ("dense", "accelerated"):
+        entry = bench[name]
+        for key in ("psnr", "seconds", "samples_per_ray", "rays_per_second"):
+            assert entry[key] > 0, (name, key)
+    assert bench["dense"]["samples_per_ray"] > bench["accelerated"]["samples_per_ray"]
+    assert 0 < bench["skipped_fraction"] < 1 and bench["speedup"] > 0
+    assert set(bench["time_to_psnr"]) == {"skipping", "no_skipping"}
+    for curve in bench["time_to_psnr"].values():
+        assert [p["budget"] for p in curve] == [1.0, 2.0]
+        assert all(p["seconds"] <= p["budget"] + 1.0 and p["steps"] > 0 for p in curve)
+    assert (out / "bench.png").stat().st_size > 1000
+    assert "speedup" in stdout
+
+
+def test_bench_rejects_bad_budgets(tmp_path):
+    assert_error(gridnerf("bench", "--scene", "sphere", "--budgets", "10,x", "--out", tmp_path / "b"), "--budgets")
+    assert not (tmp_path / "b").exists()
