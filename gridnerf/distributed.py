@@ -15,9 +15,9 @@ Semantics (DistributedDataParallel's, written out for this trainer):
   A parameter without a gradient on some rank contributes zeros (and is stepped like the others).
 - Occupancy: every rank updates the grid itself (the fields are identical, so the estimates are too), then
   `after_occupancy_update` max-all-reduces the density grid and rebuilds threshold and bitfield from it
-  exactly as OccupancyGrid.update does, so the grids stay identical on all ranks by construction. (The
-  one-off box tightening runs inside update(), before the hook: it relies on the ranks already agreeing,
-  which they do, as their fields are identical.)
+  with OccupancyGrid.rebuild, as OccupancyGrid.update does, so the grids stay identical on all ranks by
+  construction. (The one-off box tightening runs inside update(), before the hook: it relies on the ranks
+  already agreeing, which they do, as their fields are identical.)
 - Only rank 0 writes checkpoints, metrics and logs (the CLI's other ranks never touch the run directory).
 - Checkpoints hold the single model state (identical on every rank) and rank 0's ray generator, so they
   load on any number of ranks (or in a plain Trainer). On resume, rank 0 continues from the saved
@@ -177,24 +177,6 @@ def _all_reduce_mean(t: torch.Tensor):
     return dist.all_reduce(t, op=op, async_op=True)
 
 
-# --------------------------------------------------------------------------- occupancy
-
-def rebuild_occupancy(estimator, warm: bool, recompute_threshold: bool = True) -> None:
-    """Threshold and bitfield from the estimator's density, exactly as OccupancyGrid.update computes them
-    (same building blocks, same operation order, so identical densities give identical results): the
-    threshold min(mean seen density, tau / step), and during warm-up (`warm`: the update's step <
-    warmup_steps) a bitfield that marks every seen cell. Keep in step with OccupancyGrid.update."""
-    from .occupancy import UNSEEN, build_bitfield
-
-    est = estimator
-    if recompute_threshold:
-        seen = est.density >= 0
-        mean = est.density.clamp(min=0.0).sum() / seen.sum().clamp(min=1)
-        est.threshold = torch.clamp(mean, max=est.tau / est.step).reshape(1)
-    marching = torch.full_like(est.threshold, UNSEEN / 2) if warm else est.threshold
-    est.bitfield = build_bitfield(est.density, marching, est.n_levels)
-
-
 # --------------------------------------------------------------------------- trainer
 
 class DistributedTrainer(Trainer):
@@ -226,6 +208,7 @@ class DistributedTrainer(Trainer):
         self._occ_tightened = False
         self._synced = False
         self._at_rest = True
+        self._check, self._error, self._pending = False, None, None  # train()'s collective stop
 
     # -- state agreement ------------------------------------------------------------------------------
 
@@ -303,7 +286,7 @@ class DistributedTrainer(Trainer):
 
     @torch.no_grad()
     def after_occupancy_update(self) -> None:
-        """Max-all-reduce the density grid, then threshold and bitfield as OccupancyGrid.update builds them.
+        """Max-all-reduce the density grid, then threshold and bitfield by OccupancyGrid.rebuild, as update().
         If this update tightened the box, update() took the threshold before cropping: keep it (max-reduced)."""
         est = self.estimator
         if est is None or self.world_size == 1:
@@ -315,7 +298,7 @@ class DistributedTrainer(Trainer):
         if just_tightened:
             dist.all_reduce(est.threshold, op=dist.ReduceOp.MAX)
         # Trainer.step calls the hook right after update(self.global_step, ...): that step says warm-up.
-        rebuild_occupancy(est, self.global_step < est.warmup_steps, recompute_threshold=not just_tightened)
+        est.rebuild(self.global_step, recompute_threshold=not just_tightened)
 
     # -- loop -----------------------------------------------------------------------------------------
 
@@ -330,35 +313,44 @@ class DistributedTrainer(Trainer):
         steps = self.cfg.train.steps if steps is None else steps
         max_seconds = self.cfg.train.max_seconds if max_seconds is None else max_seconds
         steps, max_seconds = broadcast_object((steps, max_seconds) if self.rank == 0 else None)
-        check = _any_rank(bool(max_seconds) or callback is not None)
-        self._sync()
-        start = time.perf_counter()
-        error, pending = None, None
-        while self.global_step < steps:
-            loss = self.step()
-            stop = False
-            if callback is not None and error is None:
+        self._check = _any_rank(bool(max_seconds) or callback is not None)
+        self._error, self._pending = None, None
+        super().train(steps, max_seconds, None if callback is None else self._deferring(callback))
+
+    def _deferring(self, callback):
+        """callback, but an exception is kept for after the collective stop (and later steps skip it)."""
+        def call(trainer, loss):
+            if self._error is None:
                 try:
-                    callback(self, loss)
-                except BaseException as e:  # noqa: BLE001 - re-raised below, after the others stop
-                    error, stop = e, True
-            if max_seconds and time.perf_counter() - start >= max_seconds:
-                stop = True
-            if check:
-                if pending is not None:
-                    pending[0].wait()
-                    if pending[1][0]:
-                        pending = None
-                        break
-                flag = torch.tensor([int(stop)], dtype=torch.int32)
-                pending = (dist.all_reduce(flag, op=dist.ReduceOp.MAX, group=control_group(), async_op=True), flag)
-        if pending is not None:
-            pending[0].wait()
+                    callback(trainer, loss)
+                except BaseException as e:  # noqa: BLE001 - re-raised after the others stop
+                    self._error = e
+        return call
+
+    def should_stop(self, timed_out: bool) -> bool:
+        """Max-all-reduce this step's stop flag (timed out, or the callback raised) without waiting; stop
+        once the previous step's flag says any rank asked to."""
+        if not self._check:
+            return False
+        if self._pending is not None:
+            work, flag = self._pending
+            work.wait()
+            if flag[0]:
+                self._pending = None
+                return True
+        flag = torch.tensor([int(timed_out or self._error is not None)], dtype=torch.int32)
+        self._pending = (dist.all_reduce(flag, op=dist.ReduceOp.MAX, group=control_group(), async_op=True), flag)
+        return False
+
+    def after_train_loop(self) -> None:
+        """Wait for the last stop flag, then re-raise a callback's exception (every rank has stopped)."""
+        if self._pending is not None:
+            self._pending[0].wait()
+            self._pending = None
         self._at_rest = True
+        error, self._error = self._error, None
         if error is not None:
             raise error
-        self._sync()
-        self.train_seconds += time.perf_counter() - start
 
 
 # --------------------------------------------------------------------------- launching

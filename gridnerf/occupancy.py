@@ -282,17 +282,24 @@ class OccupancyGrid(nn.Module):
         sigma = torch.nan_to_num(sigma, nan=0.0, posinf=torch.finfo(torch.float32).max).clamp(min=0.0)
         fresh = scatter_max(cells, sigma, n)
         self.density = decayed_max(self.density.reshape(-1), fresh, self.decay).reshape(self.resolution)
-        seen = self.density >= 0
-        mean = self.density.clamp(min=0.0).sum() / seen.sum().clamp(min=1)
-        self.threshold = torch.clamp(mean, max=self.tau / self.step).reshape(1)
-        # During warm-up nothing is skipped yet: a young field's density says little, and a voxel grid only
-        # learns where rays sample, so skipping early would freeze empty-looking cells that hold matter.
-        marching = torch.full_like(self.threshold, UNSEEN / 2) if warm else self.threshold
-        self.bitfield = build_bitfield(self.density, marching, self.n_levels)
+        self.rebuild(step)
         self.n_updates += 1
         if self.tighten_box and not warm and not self._tightened:
             self.tighten()
         return True
+
+    @torch.no_grad()
+    def rebuild(self, step: int, recompute_threshold: bool = True) -> None:
+        """Threshold [1] = min(mean seen density, tau / step) and bitfield from the density [X, Y, Z], as
+        update(step) sets them; during warm-up (step < warmup_steps) every seen cell is occupied. No host sync."""
+        if recompute_threshold:
+            seen = self.density >= 0
+            mean = self.density.clamp(min=0.0).sum() / seen.sum().clamp(min=1)
+            self.threshold = torch.clamp(mean, max=self.tau / self.step).reshape(1)
+        # During warm-up nothing is skipped yet: a young field's density says little, and a voxel grid only
+        # learns where rays sample, so skipping early would freeze empty-looking cells that hold matter.
+        marching = torch.full_like(self.threshold, UNSEEN / 2) if step < self.warmup_steps else self.threshold
+        self.bitfield = build_bitfield(self.density, marching, self.n_levels)
 
     @torch.no_grad()
     def mark_invisible(self, c2w: torch.Tensor, intrinsics: torch.Tensor, width: int, height: int,

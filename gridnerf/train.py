@@ -212,10 +212,19 @@ class Trainer:
             loss = self.step()
             if callback is not None:
                 callback(self, loss)
-            if max_seconds and time.perf_counter() - start >= max_seconds:
+            if self.should_stop(bool(max_seconds) and time.perf_counter() - start >= max_seconds):
                 break
+        self.after_train_loop()
         self._sync()
         self.train_seconds += time.perf_counter() - start
+
+    def should_stop(self, timed_out: bool) -> bool:
+        """Hook after each step of train(): stop now? `timed_out`: max_seconds reached (data-parallel
+        training decides it with the other ranks here)."""
+        return timed_out
+
+    def after_train_loop(self) -> None:
+        """Hook when train()'s loop ends, before the final sync (data-parallel training settles its stop here)."""
 
     def _sync(self):
         if self.device.type == "cuda":

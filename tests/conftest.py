@@ -1,4 +1,5 @@
-"""Shared fixtures: the Warp devices to test on, and seeded generators."""
+"""Shared fixtures: the Warp devices to test on, seeded generators, and one-thread modules (take them with
+`pytestmark = pytest.mark.usefixtures("one_torch_thread")`, or "one_cli_thread" for in-process CLI runs)."""
 import os
 from pathlib import Path
 
@@ -38,3 +39,26 @@ def lego_path():
     if not (LEGO / "transforms_train.json").exists():
         pytest.skip(f"lego_400 not found at {LEGO}")
     return LEGO
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op torch thread for the module: as fast for small tensors, far faster on a busy 2-core host."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def one_cli_thread():
+    """GRIDNERF_THREADS=1 for the module (main() sets torch's thread count from it on every call); the
+    thread count and the variable are restored afterwards."""
+    old, old_env = torch.get_num_threads(), os.environ.get("GRIDNERF_THREADS")
+    os.environ["GRIDNERF_THREADS"] = "1"
+    yield
+    torch.set_num_threads(old)
+    if old_env is None:
+        os.environ.pop("GRIDNERF_THREADS", None)
+    else:
+        os.environ["GRIDNERF_THREADS"] = old_env

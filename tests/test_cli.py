@@ -3,10 +3,8 @@ resume, Ctrl-C, and one test per kind of bad input (exit status, one-line messag
 from __future__ import annotations
 
 import argparse
-import hashlib
 import importlib
 import importlib.util
-import io
 import json
 import math
 import os
@@ -15,7 +13,6 @@ import signal
 import subprocess
 import sys
 import time
-from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import numpy as np
@@ -25,52 +22,15 @@ import torch
 from gridnerf import cli
 from gridnerf.checkpoint import load_checkpoint
 
+from helpers import assert_error, gridnerf, snapshot
+
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--config", "tiny", "--no-progress"]  # 120 steps, 32x32 images: a few seconds
 METRIC_KEYS = {"psnr", "ssim", "per_view", "steps", "train_seconds", "device", "samples_per_ray",
                "occupied_fraction"}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small tensors: one intra-op thread is as fast, and far faster on a busy 2-core machine
-    (main() sets torch's thread count from GRIDNERF_THREADS on every call)."""
-    old, old_env = torch.get_num_threads(), os.environ.get("GRIDNERF_THREADS")
-    os.environ["GRIDNERF_THREADS"] = "1"
-    yield
-    torch.set_num_threads(old)
-    if old_env is None:
-        os.environ.pop("GRIDNERF_THREADS", None)
-    else:
-        os.environ["GRIDNERF_THREADS"] = old_env
-
-
-def gridnerf(*args):
-    """Run the CLI in-process: (exit status, stdout, stderr)."""
-    out, err = io.StringIO(), io.StringIO()
-    with redirect_stdout(out), redirect_stderr(err):
-        rc = cli.main([str(a) for a in args])
-    return rc, out.getvalue(), err.getvalue()
-
-
-def snapshot(folder: Path) -> dict:
-    """{relative path: sha256} of every file under folder (empty when it does not exist)."""
-    if not folder.exists():
-        return {}
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-def assert_error(result, *needles, code=2):
-    """Exit status `code`, no traceback, and one `gridnerf: error:` line naming every needle."""
-    rc, out, err = result
-    assert rc == code, (rc, out, err)
-    assert "Traceback" not in err
-    lines = [ln for ln in err.splitlines() if ln.startswith("gridnerf: error:")]
-    assert len(lines) == 1, err
-    for n in needles:
-        assert n in lines[0], (n, lines[0])
-    return lines[0]
+pytestmark = pytest.mark.usefixtures("one_cli_thread")
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,7 @@ One spawn of 2 workers does all the 2-rank work (module fixture); the 1-rank ref
 """
 import gridnerf.data  # noqa: F401  (imports gridnerf.reference in an order free of the data <-> reference cycle)
 import dataclasses
-import io
 import json
-from contextlib import redirect_stderr, redirect_stdout
 
 import pytest
 import torch
@@ -132,12 +130,7 @@ class UnionTrainer(Trainer):
         return tuple(torch.cat(x) for x in zip(*parts))
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # --------------------------------------------------------------------------- tests
@@ -235,7 +228,7 @@ def test_resume_on_two_ranks_from_rank_0_state(two_ranks):
 
 
 def test_cli_resume_on_2_ranks(tmp_path):
-    from gridnerf import cli
+    from helpers import gridnerf
 
     run = tmp_path / "run"
     # tiny preset, smaller; coarse-to-fine (8 -> 12 at step 2), so the resumed grid outgrew a fresh one
@@ -244,12 +237,6 @@ def test_cli_resume_on_2_ranks(tmp_path):
               "--set", "field.resolution=12", "--set", "field.initial_resolution=8",
               "--set", "field.upsample_steps=[2]", "--set", "occupancy.update_every=2",
               "--set", "occupancy.warmup_steps=4", "--set", "train.batch_rays=128", "--set", "train.steps=8"]
-
-    def gridnerf(*args):
-        o, e = io.StringIO(), io.StringIO()
-        with redirect_stdout(o), redirect_stderr(e):
-            rc = cli.main(list(args))
-        return rc, o.getvalue(), e.getvalue()
 
     rc, out, err = gridnerf("train", *common, "--stop-at", "4")
     assert rc == 0, err

@@ -17,12 +17,7 @@ JOINT = ["visibility.enabled=true", "visibility.warmup_steps=2", "visibility.bat
          "visibility.hidden=32", "visibility.refresh_every=3"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def cfg(*extra):

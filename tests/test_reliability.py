@@ -9,8 +9,6 @@ after --stop-at (tests/test_cli.py, tests/test_checkpoint.py).
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import io
 import os
 import random
 import shutil
@@ -19,59 +17,28 @@ import subprocess
 import sys
 import tempfile
 import time
-from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import pytest
 import torch
 
-from gridnerf import cli
 from gridnerf.checkpoint import load_checkpoint
 from gridnerf.configfile import read_config
+
+from helpers import assert_error, gridnerf, snapshot
 
 TINY = ["--config", "tiny", "--no-progress"]
 # The run of the kill and determinism tests: 4 training views (faster start), 300 steps.
 RUN_SETS = ["--set", "scene.n_train=4", "--steps", "300"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    old, old_env = torch.get_num_threads(), os.environ.get("GRIDNERF_THREADS")
-    os.environ["GRIDNERF_THREADS"] = "1"
-    yield
-    torch.set_num_threads(old)
-    if old_env is None:
-        os.environ.pop("GRIDNERF_THREADS", None)
-    else:
-        os.environ["GRIDNERF_THREADS"] = old_env
-
-
-def gridnerf(*args):
-    out, err = io.StringIO(), io.StringIO()
-    with redirect_stdout(out), redirect_stderr(err):
-        rc = cli.main([str(a) for a in args])
-    return rc, out.getvalue(), err.getvalue()
+pytestmark = pytest.mark.usefixtures("one_cli_thread")
 
 
 def spawn(*args, cwd):
     env = dict(os.environ, PYTHONUNBUFFERED="1", GRIDNERF_THREADS="1")
     return subprocess.Popen([sys.executable, "-m", "gridnerf", *map(str, args)], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def snapshot(folder: Path) -> dict:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-def one_error_line(rc, out, err, *needles):
-    assert rc == 2, (rc, out, err)
-    assert "Traceback" not in err
-    lines = [ln for ln in err.splitlines() if ln.startswith("gridnerf: error:")]
-    assert len(lines) == 1, err
-    for n in needles:
-        assert n in lines[0], (n, lines[0])
-    return lines[0]
 
 
 def field_of(path: Path) -> dict:
@@ -260,7 +227,7 @@ def test_full_disk_loses_nothing_and_resume_continues(tiny_run):
 def test_full_disk_error_is_one_clear_line(tiny_run):
     with tmpfs("4m") as disk:
         run, before, (rc, out, err) = _train_on_full_disk(tiny_run, disk)
-        one_error_line(rc, out, err, "No space left on device")
+        assert_error((rc, out, err), "No space left on device")
 
 
 def _read_only(folder: Path):
@@ -289,7 +256,7 @@ def test_read_only_run_directory_gives_one_line(tiny_run, tmp_path, command):
             rc, out, err = gridnerf("train", "--no-progress", "--out", run, "--resume", "--steps", "60")
         else:
             rc, out, err = gridnerf("eval", run, "--max-views", "1")
-        one_error_line(rc, out, err, needle, str(run))
+        assert_error((rc, out, err), needle, str(run))
         assert snapshot(run) == before
         if disk is None:
             os.chmod(run, 0o755)
@@ -323,6 +290,6 @@ def test_malicious_checkpoint_is_refused_by_every_command(tiny_run, tmp_path, co
             "export": ["export", run, "--mesh", tmp_path / "mesh.ply"],
             "train": ["train", "--no-progress", "--out", run, "--resume"]}[command]
     rc, out, err = gridnerf(*argv)
-    one_error_line(rc, out, err, "checkpoint.pt")
+    assert_error((rc, out, err), "checkpoint.pt")
     assert not marker.exists(), "unpickling ran code from the checkpoint"
     assert snapshot(run) == before

@@ -3,61 +3,22 @@ tests/test_cli.py): train -> distill -> relight under directional, point and env
 shadows, a light orbit video, joint distillation during `gridnerf train`, and one-line errors."""
 from __future__ import annotations
 
-import hashlib
-import io
 import json
-import os
 import shutil
 import sys
-from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from gridnerf import cli
+from helpers import assert_error, gridnerf, snapshot
 
 TINY = ["--config", "tiny", "--no-progress"]
 DISTILL = ["--steps", "40", "--batch", "512", "--eval-pairs", "2000"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread (main() reads GRIDNERF_THREADS on every call): fastest for these small tensors."""
-    old, old_env = torch.get_num_threads(), os.environ.get("GRIDNERF_THREADS")
-    os.environ["GRIDNERF_THREADS"] = "1"
-    yield
-    torch.set_num_threads(old)
-    if old_env is None:
-        os.environ.pop("GRIDNERF_THREADS", None)
-    else:
-        os.environ["GRIDNERF_THREADS"] = old_env
-
-
-def gridnerf(*args):
-    """Run the CLI in-process: (exit status, stdout, stderr)."""
-    out, err = io.StringIO(), io.StringIO()
-    with redirect_stdout(out), redirect_stderr(err):
-        rc = cli.main([str(a) for a in args])
-    return rc, out.getvalue(), err.getvalue()
-
-
-def assert_error(result, *needles, code=2):
-    """Exit status `code`, no traceback, and one `gridnerf: error:` line naming every needle."""
-    rc, out, err = result
-    assert rc == code, (rc, out, err)
-    assert "Traceback" not in err
-    lines = [ln for ln in err.splitlines() if ln.startswith("gridnerf: error:")]
-    assert len(lines) == 1, err
-    for n in needles:
-        assert n in lines[0], (n, lines[0])
-    return lines[0]
-
-
-def snapshot(folder: Path) -> dict:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+pytestmark = pytest.mark.usefixtures("one_cli_thread")
 
 
 def read_png(path: Path) -> np.ndarray:
