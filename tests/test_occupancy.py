@@ -261,11 +261,14 @@ def tiny_scene():
 
 class HostSyncGuard(TorchFunctionMode):
     """Refuse the tensor operations that read device values on the host (a CPU stand-in for
-    torch.cuda.set_sync_debug_mode): item, tolist, bool/int/float/index, nonzero, numpy, boolean masks."""
+    torch.cuda.set_sync_debug_mode): item, tolist, bool/int/float/index, nonzero, numpy, boolean masks,
+    and tensors built from host data (torch.tensor & co.: on CUDA a pageable host-to-device copy, which
+    waits for the stream)."""
 
     REFUSED = {torch.Tensor.item, torch.Tensor.tolist, torch.Tensor.__bool__, torch.Tensor.__int__,
                torch.Tensor.__float__, torch.Tensor.__index__, torch.Tensor.nonzero, torch.nonzero,
-               torch.Tensor.numpy, torch.masked_select, torch.Tensor.masked_select}
+               torch.Tensor.numpy, torch.masked_select, torch.Tensor.masked_select,
+               torch.tensor, torch.as_tensor, torch.Tensor.new_tensor}
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         if func in self.REFUSED:
@@ -295,6 +298,15 @@ def test_trainer_step_with_occupancy_has_no_host_sync(tiny_scene):
         out.rgb.sum().backward()
         trainer.budget.record(est.demand, 256)
     trainer.budget.plan()
+    # And whole steps (sampling, loss, non-finite guard, fused Adam), with the budget's plan fixed: it reads
+    # pinned host memory that a CUDA event says has landed, which the guard cannot tell from a sync.
+    plan = trainer.budget.plan()
+    trainer.budget.plan = lambda: plan
+    with HostSyncGuard():
+        for _ in range(3):
+            loss = trainer.step()
+    del trainer.budget.plan
+    assert torch.isfinite(loss)
     if torch.cuda.is_available():
         torch.cuda.synchronize()
         torch.cuda.set_sync_debug_mode("error")
