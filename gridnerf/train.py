@@ -58,9 +58,6 @@ class Trainer:
         self.cfg = cfg
         self.device = resolve_device(cfg.train.device)
         torch.manual_seed(cfg.train.seed)
-        if self.device.type == "cuda":
-            # Process-wide switch; the MLP matmuls dominate the uniform (no skipping) step.
-            torch.backends.cuda.matmul.allow_tf32 = cfg.train.tf32
         self.scene = scene if scene is not None else scene_from_config(cfg, self.device)
         self.aabb = self.scene.aabb.to(self.device).float()
         self.background = self.scene.background.to(self.device).float()
@@ -149,6 +146,17 @@ class Trainer:
         return o, d, self.images[img, row, col]
 
     def step(self) -> torch.Tensor:
+        # TF32 matmuls (train.tf32) for the training step only: evaluation and the dense reference keep
+        # full float32, so accelerated-vs-reference comparisons are not blurred by matmul precision.
+        matmul = torch.backends.cuda.matmul
+        before = matmul.allow_tf32
+        matmul.allow_tf32 = self.device.type == "cuda" and self.cfg.train.tf32
+        try:
+            return self._step()
+        finally:
+            matmul.allow_tf32 = before
+
+    def _step(self) -> torch.Tensor:
         self._maybe_upsample()
         self.field.train()
         n_rays = self.cfg.train.batch_rays
