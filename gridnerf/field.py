@@ -96,6 +96,21 @@ class VoxelField(nn.Module):
         return (self.aabb[1] - self.aabb[0]) / (self._voxel_scale.new_tensor(self.resolution) - 1)
 
 
+def grid_tv(grid: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Total-variation penalty of a grid [X, Y, Z, F], sampled: the mean squared difference between n
+    random vertices and their +x, +y, +z neighbours, summed over the three axes (no host sync)."""
+    dev = grid.device
+    ijk = [torch.randint(0, max(1, r - 1), (n,), device=dev, generator=generator) for r in grid.shape[:3]]
+    c = grid[ijk[0], ijk[1], ijk[2]]
+    total = grid.new_zeros(())
+    for axis in range(3):
+        if grid.shape[axis] > 1:
+            nb = list(ijk)
+            nb[axis] = nb[axis] + 1
+            total = total + ((grid[nb[0], nb[1], nb[2]] - c) ** 2).mean()
+    return total
+
+
 def default_step(aabb: torch.Tensor, divisions: int = 1024) -> float:
     """instant-ngp's marching step: sqrt(3) * box size / divisions (largest box side)."""
     return math.sqrt(3.0) * float((aabb[1] - aabb[0]).max()) / divisions

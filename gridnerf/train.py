@@ -12,7 +12,7 @@ from .errors import GridNerfError
 
 from .data.rays import camera_rays, pixel_rays
 from .data.types import SceneData, Split
-from .field import VoxelField, default_step
+from .field import VoxelField, default_step, grid_tv
 from .metrics import psnr, ssim
 from .occupancy import OccupancyGrid, SampleBudget
 from .render import render_rays
@@ -169,6 +169,8 @@ class Trainer:
         if self.budget is not None:
             self.budget.record(self.estimator.demand, n_rays)
         loss = torch.mean((out.rgb - target) ** 2)
+        if self.cfg.train.tv_weight > 0:
+            loss = loss + self.cfg.train.tv_weight * grid_tv(self.field.grid, 4 * n_rays, self.generator)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.reduce_gradients()
