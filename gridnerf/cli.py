@@ -573,9 +573,12 @@ def _register_plugins(sub, common):
         if register is None:
             continue
         register(sub)
-        for p in sub.choices.values():
+        for p in sub.choices.values():  # plugins take the common options after their command too
             if not any("--debug" in a.option_strings for a in p._actions):
                 p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+            if not any("--threads" in a.option_strings for a in p._actions):
+                p.add_argument("--threads", type=int, metavar="N", default=argparse.SUPPRESS,
+                               help="CPU threads for torch (default: $GRIDNERF_THREADS, else the idle cores)")
 
 
 def _stub(sub, names: str, module: str, error: Exception):

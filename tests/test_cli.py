@@ -276,6 +276,11 @@ def test_threads_option(tmp_path, monkeypatch):
     monkeypatch.setenv("GRIDNERF_THREADS", "1")
     gridnerf("train", "--steps", "0", "--out", tmp_path / "r")
     assert torch.get_num_threads() == 1
+    plugin_commands = [("bench", "--out", tmp_path / "b"), ("distill", tmp_path / "r"),
+                       ("relight", tmp_path / "r", "--light", "dir:30,40"),
+                       ("inspect", tmp_path / "r", "--what", "occupancy")]
+    for args in plugin_commands:  # plugin commands take it after their name too
+        assert_error(gridnerf(*args, "--threads", "0"), "--threads")
 
 
 def test_debug_shows_traceback(tmp_path):
