@@ -27,21 +27,29 @@ def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.T
             render_rays(field, rays_o[s:s + chunk], rays_d[s:s + chunk], aabb, step, bg, estimator)
             for s, bg in zip(range(0, rays_o.shape[0], chunk), bgs)])
     n = rays_o.shape[0]
-    rows = n
-    if estimator is None:
-        ray_idx, t0, t1 = uniform_samples(rays_o, rays_d, aabb, step)
-    else:
-        ray_idx, t0, t1 = estimator.sample(field, rays_o, rays_d, step)
-        # A fixed-size (training) buffer ends in padding owned by a dummy ray n: give it a zero row to
-        # gather from; composite() ignores it (zero gradients), so no host sync is needed to cut it off.
-        rows = n + 1
-        rays_o = torch.cat([rays_o, rays_o.new_zeros(1, 3)])
-        rays_d = torch.cat([rays_d, rays_d.new_zeros(1, 3)])
-    idx = ray_idx.long()
+    rays_o, rays_d, idx, t0, t1 = packed_samples(field, rays_o, rays_d, aabb, step, estimator)
     mid = 0.5 * (t0 + t1)
     x = rays_o[idx] + mid[:, None] * rays_d[idx]
     sigma, rgb = field.query(x, rays_d[idx])
     out_rgb, opacity, depth = composite(sigma, rgb, t0, t1, idx, n, background)
     live = (t1 > t0).to(rays_o.dtype)
-    spr = torch.zeros(rows, dtype=rays_o.dtype, device=rays_o.device).index_add(0, idx, live)
+    spr = torch.zeros(rays_o.shape[0], dtype=rays_o.dtype, device=rays_o.device).index_add(0, idx, live)
     return RenderOutput(out_rgb, opacity, depth, spr[:n])
+
+
+def packed_samples(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.Tensor, step: float,
+                   estimator=None):
+    """Samples of R rays (unit directions), uniform or from the estimator, sorted by ray:
+    -> (rays_o, rays_d, ray_indices [S] long, t_start [S], t_end [S]).
+
+    A fixed-size (training) buffer ends in padding owned by a dummy ray R: the returned rays then carry
+    a zero row R to gather from, and composite(..., n_rays=R) ignores that padding (zero gradients), so no
+    host sync is needed to cut it off.
+    """
+    if estimator is None:
+        ray_idx, t0, t1 = uniform_samples(rays_o, rays_d, aabb, step)
+    else:
+        ray_idx, t0, t1 = estimator.sample(field, rays_o, rays_d, step)
+        rays_o = torch.cat([rays_o, rays_o.new_zeros(1, 3)])
+        rays_d = torch.cat([rays_d, rays_d.new_zeros(1, 3)])
+    return rays_o, rays_d, ray_idx.long(), t0, t1
