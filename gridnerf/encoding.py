@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import torch
 
+from . import ops
+from .kernels import encoding as encoding_kernels
+
 _C0 = 0.28209479177387814
 _C1 = 0.4886025119029199
 _C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
@@ -23,9 +26,6 @@ def sh_encode(d: torch.Tensor, degree: int = 3) -> torch.Tensor:
         raise ValueError(f"sh degree must be 0..3, got {degree}")
     if d.requires_grad and torch.is_grad_enabled():
         return sh_encode_torch(d, degree)
-    from . import ops
-    from .kernels import encoding as encoding_kernels
-
     d = d.contiguous()
     out = ops._alloc((d.shape[0], sh_dim(degree)), d)
     if d.shape[0]:

@@ -89,8 +89,7 @@ class VoxelField(nn.Module):
         res = _as_res(resolution)
         vol = self.grid.permute(3, 0, 1, 2)[None]
         new = F.interpolate(vol, size=res, mode="trilinear", align_corners=True)[0].permute(1, 2, 3, 0)
-        self.grid = nn.Parameter(new.contiguous())
-        self._set_voxel_scale()
+        self.grid = nn.Parameter(new.contiguous())  # to_voxel re-derives its scale for the new size
 
     def voxel_size(self) -> torch.Tensor:
         return (self.aabb[1] - self.aabb[0]) / (self._voxel_scale.new_tensor(self.resolution) - 1)
