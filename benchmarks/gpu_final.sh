@@ -1,20 +1,32 @@
 #!/usr/bin/env bash
-# One burst on the GPU machine after `gpu_session.sh stage1` and `stage2` (carry .gpu/lego_c with it):
-# the lego bench (issues 2/3), the cuda tests, then a short joint-distilled lego run and the NeRV head
-# benchmark (issue 7). Each part has its own time limit, so a cut-off call still returns what ran.
+# One burst on the GPU machine after `gpu_session.sh stage1` and `stage2`: the lego bench (issues 2/3),
+# the cuda tests, then a short joint-distilled lego run, the NeRV head benchmark on its head, a post-hoc
+# `gridnerf distill` and the benchmark again (issue 7). PARTS picks (default "bench tests nerv"), so the
+# burst can be split over two calls; each part has its own time limit, so a cut-off call still returns
+# what ran.
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
 OUT=${OUT:-/tmp/out}
+PARTS=${PARTS:-bench tests nerv}
 mkdir -p "$OUT"
-[ -d .gpu/lego_c ] && cp -r .gpu/lego_c/. /tmp/lego_400/
+for part in lego_c lego_t; do if [ -d .gpu/$part ]; then cp -r .gpu/$part/. /tmp/lego_400/; fi; done
 rm -f /tmp/lego_400/transforms_val.json  # the carried json has no val images
 python3 -m pip install -q --no-deps --no-build-isolation --no-index --upgrade --target /tmp/site . 2>&1 | tail -2
-BUDGETS=${BUDGETS:-10,30,60,120} EVAL_VIEWS=${EVAL_VIEWS:-10} DENSE_VIEWS=${DENSE_VIEWS:-8} \
-  timeout "${BENCH_S:-400}" bash benchmarks/gpu_bench.sh lego
-timeout "${TEST_S:-80}" python3 -P -m pytest -q -k cuda -p no:cacheprovider tests/test_kernels.py \
-  tests/test_render.py tests/test_march.py tests/test_occupancy.py tests/test_visibility.py tests/test_encoding.py \
-  tests/test_joint_visibility.py 2>&1 | tee "$OUT/tests_cuda.log" | tail -12
-timeout "${NERV_S:-150}" sh -c "python3 -P -m gridnerf train --config lego --data /tmp/lego_400 --device cuda \
-  --max-seconds 40 --set visibility.enabled=true --no-progress --out /tmp/run_vis > $OUT/train_vis.log 2>&1; \
-  tail -3 $OUT/train_vis.log; python3 -P benchmarks/bench_visibility.py --run /tmp/run_vis --pairs 1000000 \
-  --out $OUT/visibility.json 2>&1 | tail -8"
+if [[ " $PARTS " == *" bench "* ]]; then
+  BUDGETS=${BUDGETS:-10,30,60,120} EVAL_VIEWS=${EVAL_VIEWS:-10} DENSE_VIEWS=${DENSE_VIEWS:-8} \
+    timeout "${BENCH_S:-400}" bash benchmarks/gpu_bench.sh lego
+fi
+if [[ " $PARTS " == *" tests "* ]]; then
+  timeout "${TEST_S:-80}" python3 -P -m pytest -q -k cuda -p no:cacheprovider tests/test_kernels.py \
+    tests/test_render.py tests/test_march.py tests/test_occupancy.py tests/test_visibility.py \
+    tests/test_encoding.py tests/test_joint_visibility.py 2>&1 | tee "$OUT/tests_cuda.log" | tail -12
+fi
+if [[ " $PARTS " == *" nerv "* ]]; then
+  timeout "${NERV_S:-240}" sh -c "python3 -P -m gridnerf train --config lego --data /tmp/lego_400 --device cuda \
+    --max-seconds ${NERV_TRAIN_S:-40} --set visibility.enabled=true ${NERV_SET:-} --no-progress --out /tmp/run_vis \
+    > $OUT/train_vis.log 2>&1; tail -3 $OUT/train_vis.log; \
+    python3 -P benchmarks/bench_visibility.py --run /tmp/run_vis --pairs 1000000 --out $OUT/visibility_joint.json \
+    2>&1 | tail -3; python3 -P -m gridnerf distill /tmp/run_vis --steps ${DISTILL_STEPS:-4000} --device cuda \
+    > $OUT/distill.log 2>&1; tail -2 $OUT/distill.log; python3 -P benchmarks/bench_visibility.py --run /tmp/run_vis \
+    --pairs 1000000 --out $OUT/visibility_distill.json 2>&1 | tail -3"
+fi
