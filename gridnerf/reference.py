@@ -105,14 +105,22 @@ def uniform_samples(rays_o, rays_d, aabb, step: float):
     return ray_indices, t0.reshape(-1), t1.reshape(-1)
 
 
-def render_rays_dense(field, rays_o, rays_d, aabb, step: float, background=None, chunk: int = 1 << 16):
+def render_rays_dense(field, rays_o, rays_d, aabb, step: float, background=None, chunk: int = 1 << 16,
+                      max_samples: int = 1 << 22):
     """The oracle renderer: march every ray across the whole box at a fixed step, no skipping.
 
     field: anything with query(x [N,3], d [N,3]) -> (sigma [N], rgb [N,3]);
     rays_o, rays_d: [R, 3] (d normalised here, as render_rays does); aabb: [2, 3]; background: None,
     [3] or [R, 3]. Runs in the dtype of rays_o (float64 for the strictest checks).
+    Chunks hold at most `chunk` rays and about `max_samples` sample slots (a 400x400 view of a
+    1024-step box is ~10^8 samples: its field query would not fit in GPU memory at once); the
+    samples lie on one t grid, so the chunking does not change the result.
     """
     rays_d = unit_directions(rays_d)
+    if rays_o.shape[0]:
+        near, far = ray_aabb_intersect(rays_o, rays_d, aabb.to(rays_o))
+        slots = max(1, math.ceil(float((far - near).max()) / step)) + 3  # as uniform_samples counts them
+        chunk = max(1, min(chunk, max_samples // slots))
     outs = []
     for s in range(0, rays_o.shape[0], chunk):
         o, d = rays_o[s:s + chunk], rays_d[s:s + chunk]

@@ -52,3 +52,27 @@ def test_field_gradients_flow_through_render(device):
     out.rgb.sum().backward()
     assert torch.isfinite(field.grid.grad).all() and field.grid.grad.abs().sum() > 0
     assert all(torch.isfinite(p.grad).all() for p in field.color_net.parameters())
+
+
+def test_dense_reference_bounds_samples_per_chunk(device):
+    """max_samples splits the rays so no field query exceeds it, and the image does not change."""
+    torch.manual_seed(2)
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], device=device)
+    field = VoxelField(aabb, resolution=9, feat_dim=4, hidden=16, geo_feat_dim=3, sh_degree=1,
+                       density_shift=0.0, init_scale=1.0).to(device)
+    o, d = random_rays(97, torch.Generator().manual_seed(2), device)
+    step = 2 * 3 ** 0.5 / 64
+    sizes = []
+    query = field.query
+
+    def counting_query(x, dirs):
+        sizes.append(x.shape[0])
+        return query(x, dirs)
+
+    with torch.no_grad():
+        whole = render_rays_dense(field, o, d, aabb, step, torch.ones(3, device=device))
+        field.query = counting_query
+        split = render_rays_dense(field, o, d, aabb, step, torch.ones(3, device=device), max_samples=1000)
+    assert len(sizes) > 1 and max(sizes) <= 1000
+    for name in ("rgb", "opacity", "depth", "samples_per_ray"):
+        torch.testing.assert_close(getattr(split, name), getattr(whole, name), rtol=0, atol=1e-6)
