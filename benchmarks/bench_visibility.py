@@ -12,7 +12,10 @@ field's resolution, unless --grid-resolution), with empty-cell skipping.
 Reports mean |V - V_true| and median |D - D_true| (also in voxels) on held-out (x, w) pairs near surfaces
 (x from camera-ray termination points, w uniform), head queries/s vs marches/s on that same batch (best
 of --repeat, device synchronised around each timed call), and the PSNR of test views relit with the
-head against the same views relit by marching. Prints one JSON line; --out FILE.json writes it too.
+head against the same views relit by marching. Two marches: of the baked density grid the targets come
+from (a few MB of floats, cheap), and of the field itself (its density network at every sample, with the
+run's occupancy skipping), the brute force a head query stands in for; the errors of the head and of the
+grid against the field march are reported too. Prints one JSON line; --out FILE.json writes it too.
 """
 from __future__ import annotations
 
@@ -64,6 +67,35 @@ def _distill(head, grid, surf, steps, batch, dev, seed):
         dist.step(tuple(r[idx] for r in surf))
     _sync(dev)
     return time.perf_counter() - t0
+
+
+class _DensityOnly:
+    """The field seen by a visibility march: query() returns its density and a dummy colour (the
+    colour MLP would be wasted on a shadow ray)."""
+
+    def __init__(self, field):
+        self.field = field
+
+    def __getattr__(self, name):
+        return getattr(self.field, name)
+
+    def query(self, x, d):
+        sigma = self.field.density(x)
+        return sigma, sigma.new_zeros(sigma.shape[0], 3)
+
+
+def field_march(field, aabb, step, estimator, chunk):
+    """A visibility function (x, w) -> (V, D) that marches the field itself from x along w (its density at
+    every sample, the occupancy grid's skipping and early stop when there is one): the brute force
+    a head query replaces. D is render_rays' unnormalised expected depth, V = 1 - opacity."""
+    from gridnerf.render import render_rays
+
+    density_only = _DensityOnly(field)
+
+    def fn(x, w):
+        out = render_rays(density_only, x, w, aabb, step, None, estimator, chunk=chunk)
+        return 1.0 - out.opacity, out.depth
+    return fn
 
 
 def _run_setup(args, dev):
@@ -166,6 +198,11 @@ def main(argv=None):
         t_march = _timed(lambda: grid.march(x, w), dev, args.repeat)
         t_march_noskip = _timed(lambda: grid.march(x, w, skip=False), dev, args.repeat)
         samples = grid.march(x, w, return_samples=True)[2]
+        by_field = field_march(field, aabb, step, estimator, args.chunk)
+        t_field = _timed(lambda: by_field(x, w), dev, args.repeat)
+        v_f, d_f = by_field(x, w)
+        v_g, d_g = grid.march(x, w)
+        v_h, d_h = query(x, w)
     light = directional_light(45.0, 30.0)
     kw = dict(normal_h=h, bias=2 * h, ambient=0.15, background=background, estimator=estimator,
               density_fn=field.density)
@@ -186,6 +223,12 @@ def main(argv=None):
         "head_seconds": t_head, "march_seconds": t_march, "march_noskip_seconds": t_march_noskip,
         "head_queries_per_s": x.shape[0] / t_head, "march_per_s": x.shape[0] / t_march,
         "march_noskip_per_s": x.shape[0] / t_march_noskip, "speedup": t_march / t_head,
+        # the brute force the head replaces: marching the field's density (not its baked grid)
+        "field_march_seconds": t_field, "field_march_per_s": x.shape[0] / t_field,
+        "speedup_vs_field_march": t_field / t_head,
+        "grid_vs_field_mean_abs_v": float((v_g - v_f).abs().mean()),
+        "head_vs_field_mean_abs_v": float((v_h - v_f).abs().mean()),
+        "head_vs_field_median_abs_d_voxels": float((d_h - d_f).abs().median()) / stats["voxel"],
         "relit_psnr_head_vs_march": scores,
         "relit_psnr_head_vs_march_mean": sum(scores) / len(scores) if scores else None,
         "distill_steps": steps, "distill_seconds": distill_s,
