@@ -80,6 +80,8 @@ class VisibilityConfig:
     layers: int = 3
     dir_freqs: int = 4
     pos_freqs: int = 2
+    probe_samples: int = 8           # near-field probe: the density snapshot at x + k h w, k = 1..K (0 = none)
+    probe_spacing: float = 1.0       # h in voxels of the density snapshot
     lr: float = 5e-3
     lr_grid: float = 0.05
     batch: int = 8192                # (x, w) pairs per distillation step

@@ -392,6 +392,8 @@ RULES: dict[str, tuple] = {
     "train.eval_every": (_ge0, ">= 0 (0 = only at the end)"),
     "train.log_every": (_ge1, ">= 1"),
     "train.checkpoint_every": (_ge0, ">= 0 (0 = only at the end)"),
+    "visibility.probe_samples": (_ge0, ">= 0 (0 = no near-field probe)"),
+    "visibility.probe_spacing": (_gt0, "> 0"),
 }
 
 

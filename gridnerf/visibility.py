@@ -36,24 +36,38 @@ class VisibilityHead(nn.Module):
     """Coarse latent grid [R, R, R, F] (Warp trilinear) + Fourier encodings of the normalised position
     and of the direction, decoded by a small MLP into V = sigmoid(.) and D = t_exit * sigmoid(.).
 
+    With probe_samples K > 0 the MLP also reads a near-field probe: log(1 + sigma h) of a stop-gradient
+    density grid (the distillation snapshot, set by set_probe) at x + k h w, k = 1..K, h = probe_spacing
+    voxels of that grid. The occlusion right next to a surface point (whether w points into the surface)
+    is the sharpest part of V; a coarse latent grid smears it, the probe reads it (lego, CPU: mean |dV|
+    0.059 -> 0.032 with K = 8 at equal steps). The probe grid is a buffer (saved with the head), so the
+    head never pulls the field.
+
     The sigmoid times the box-exit distance keeps D in [0, t_exit] with a gradient everywhere (a clamp
     of a softplus would stop the gradient wherever it bites).
     forward(x [N, 3], w [N, 3] unit) -> (V [N], D [N]).
     """
 
     def __init__(self, aabb: torch.Tensor, resolution: int = 32, feat_dim: int = 8, hidden: int = 64,
-                 layers: int = 3, dir_freqs: int = 4, pos_freqs: int = 2, init_scale: float = 0.1):
+                 layers: int = 3, dir_freqs: int = 4, pos_freqs: int = 2, init_scale: float = 0.1,
+                 probe_samples: int = 0, probe_spacing: float = 1.0):
         super().__init__()
         self.register_buffer("aabb", aabb.detach().clone().float())
         self.dir_freqs = dir_freqs
         self.pos_freqs = pos_freqs
+        self.probe_samples = probe_samples
+        self.probe_spacing = probe_spacing
         self.grid = nn.Parameter(torch.empty(resolution, resolution, resolution, feat_dim)
                                  .uniform_(-init_scale, init_scale))
         # voxels per unit of the normalised box, as a buffer: a torch.tensor(..., device=cuda) built in
         # forward() would be a host-to-device copy, i.e. a stream sync, on every query
         self.register_buffer("_scale", torch.tensor(self.grid.shape[:3], dtype=torch.float32) - 1,
                              persistent=False)
-        n_in = feat_dim + 3 * (1 + 2 * dir_freqs) + 3 * (1 + 2 * pos_freqs)
+        # the probe's density grid [X, Y, Z, 1] and its spacing h (0-d); a 2^3 zero grid until set_probe
+        self.register_buffer("probe_density", torch.zeros(2, 2, 2, 1))
+        self.register_buffer("probe_step", torch.zeros(()))
+        self.register_buffer("_probe_voxel", self.aabb[1] - self.aabb[0], persistent=False)  # [3]
+        n_in = feat_dim + 3 * (1 + 2 * dir_freqs) + 3 * (1 + 2 * pos_freqs) + probe_samples
         mods, width = [], n_in
         for _ in range(layers):
             mods += [nn.Linear(width, hidden), nn.ReLU(inplace=True)]
@@ -67,6 +81,38 @@ class VisibilityHead(nn.Module):
     def resolution(self) -> tuple[int, int, int]:
         return tuple(self.grid.shape[:3])
 
+    @torch.no_grad()
+    def set_probe(self, density: torch.Tensor) -> None:
+        """Use the vertex density grid [X, Y, Z] over this head's box as the probe (copied, detached)."""
+        if not self.probe_samples:
+            return
+        dens = density.detach().float().reshape(*density.shape[:3], 1).contiguous().to(self.aabb.device)
+        self.probe_density = dens.clone()
+        self._set_probe_voxel()
+        self.probe_step = (self.probe_spacing * self._probe_voxel.min()).reshape(())
+
+    def _set_probe_voxel(self) -> None:
+        # divisors are python numbers: a tensor of the shape built on the device would be a host copy
+        ext = self.aabb[1] - self.aabb[0]
+        self._probe_voxel = torch.stack([ext[i] / max(1, self.probe_density.shape[i] - 1) for i in range(3)])
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # the probe grid's shape follows the snapshot it was set from, not the constructor
+        key = prefix + "probe_density"
+        if key in state_dict:
+            self.probe_density = torch.empty_like(state_dict[key], device=self.probe_density.device)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self._set_probe_voxel()
+
+    def probe(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """[N, K]: log(1 + sigma(x + k h w) h) for k = 1..K from the probe grid (points clamped to the box)."""
+        lo, hi = self.aabb[0], self.aabb[1]
+        k = torch.arange(1, self.probe_samples + 1, device=x.device, dtype=x.dtype)
+        pts = x[:, None, :] + (self.probe_step * k)[None, :, None] * w[:, None, :]      # [N, K, 3]
+        pts = torch.minimum(torch.maximum(pts, lo), hi).reshape(-1, 3)
+        sigma = ops.trilinear(self.probe_density, ((pts - lo) / self._probe_voxel).contiguous())
+        return torch.log1p(sigma.reshape(x.shape[0], -1).clamp(min=0.0) * self.probe_step)
+
     def forward(self, x: torch.Tensor, w: torch.Tensor):
         in_dtype = x.dtype
         x = x.float()
@@ -74,8 +120,10 @@ class VisibilityHead(nn.Module):
         lo, hi = self.aabb[0], self.aabb[1]
         unit = (x - lo) / (hi - lo)  # 0..1 across the box
         feats = ops.trilinear(self.grid, (unit * self._scale).contiguous())
-        h = self.mlp(torch.cat([feats, fourier_encode(w, self.dir_freqs),
-                                fourier_encode(2.0 * unit - 1.0, self.pos_freqs)], -1))
+        inputs = [feats, fourier_encode(w, self.dir_freqs), fourier_encode(2.0 * unit - 1.0, self.pos_freqs)]
+        if self.probe_samples:
+            inputs.append(self.probe(x, w))
+        h = self.mlp(torch.cat(inputs, -1))
         vis = torch.sigmoid(h[:, 0])
         depth = box_exit(x, w, self.aabb) * torch.sigmoid(h[:, 1])
         return vis.to(in_dtype), depth.to(in_dtype)
@@ -212,6 +260,7 @@ class Distiller:
         self.field = field
         self.grid_resolution = grid_resolution
         self.grid = grid if grid is not None else MarchGrid.from_field(field, grid_resolution)
+        head.set_probe(self.grid.density)
         self.weight = weight
         self.batch = batch
         self.uniform_fraction = uniform_fraction
@@ -234,6 +283,7 @@ class Distiller:
         same = self.grid_resolution is not None or tuple(self.grid.density.shape) == tuple(self.field.resolution)
         self.grid = MarchGrid.from_field(self.field, self.grid_resolution, step=self.grid.step if same else None,
                                          eps=self.grid.eps)
+        self.head.set_probe(self.grid.density)
 
     def sample(self, rays=None):
         """(x [B, 3] inside the box, w [B, 3] unit) for one step; rays as in step()."""
@@ -282,6 +332,7 @@ class Distiller:
         g = state["grid"]
         self.grid = MarchGrid(g["density"].to(dev), g["occupancy"].to(dev), g["aabb"].to(dev), float(g["step"]),
                               float(g["eps"]))
+        self.head.set_probe(self.grid.density)
         self.optimizer.load_state_dict(state["optimizer"])
         self.steps = int(state["steps"])
         self.non_finite = state["non_finite"].to(dev).reshape(()).clone()
@@ -307,7 +358,8 @@ def evaluate_head(head: VisibilityHead, grid: MarchGrid, x: torch.Tensor, w: tor
 
 def head_from_config(vc, aabb: torch.Tensor) -> VisibilityHead:
     """A VisibilityHead from a VisibilityConfig ([visibility] section)."""
-    return VisibilityHead(aabb, vc.resolution, vc.feat_dim, vc.hidden, vc.layers, vc.dir_freqs, vc.pos_freqs)
+    return VisibilityHead(aabb, vc.resolution, vc.feat_dim, vc.hidden, vc.layers, vc.dir_freqs, vc.pos_freqs,
+                          probe_samples=vc.probe_samples, probe_spacing=vc.probe_spacing)
 
 
 SEED_OFFSET = 7919  # the head's seed is train.seed + this: its own stream, apart from the Trainer's
@@ -432,9 +484,13 @@ def load_head(path, aabb: torch.Tensor, device="cpu") -> VisibilityHead:
             or not isinstance(state.get("config"), dict) or not isinstance(state.get("head"), dict):
         raise CheckpointError(f"{path}: not a gridnerf visibility head")
     known = {k: v for k, v in state["config"].items() if k in VisibilityConfig.__dataclass_fields__}
+    known.setdefault("probe_samples", 0)  # heads saved before the probe existed have none
     try:
         head = head_from_config(VisibilityConfig(**known), aabb).to(device)
-        head.load_state_dict(state["head"])
+        saved = state["head"]
+        if not head.probe_samples:  # an older file has no (unused) probe buffers
+            saved = {**{k: v for k, v in head.state_dict().items() if k.startswith("probe_")}, **saved}
+        head.load_state_dict(saved)
     except (RuntimeError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: visibility head does not match its stored config "
                               f"({' '.join(str(e).split())[:160]})") from None

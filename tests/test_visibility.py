@@ -178,8 +178,10 @@ def test_head_reaches_accuracy_on_tiny_scene():
     assert stats["median_abs_d_voxels"] < 1.0, stats
 
 
-def test_distillation_is_stop_gradient():
-    """A distillation step changes the head only: field parameters stay bit-identical, grads None."""
+@pytest.mark.parametrize("probe", [0, 3])
+def test_distillation_is_stop_gradient(probe):
+    """A distillation step changes the head only: field parameters stay bit-identical, grads None
+    (with the near-field probe too: it reads a detached copy of the density snapshot)."""
     from gridnerf.field import VoxelField
 
     torch.manual_seed(0)
@@ -187,7 +189,7 @@ def test_distillation_is_stop_gradient():
     field = VoxelField(aabb, resolution=9, feat_dim=4, hidden=16, geo_feat_dim=3, sh_degree=1,
                        density_shift=1.0)
     before = {k: v.detach().clone() for k, v in field.state_dict().items()}
-    head = VisibilityHead(aabb, resolution=5, feat_dim=4)
+    head = VisibilityHead(aabb, resolution=5, feat_dim=4, probe_samples=probe)
     head_before = [p.detach().clone() for p in head.parameters()]
     dist = Distiller(head, field=field, grid_resolution=9, batch=256, refresh_every=1)
     # a rays batch too, built from the field's own render, with grad enabled on the field
@@ -205,3 +207,66 @@ def test_distillation_is_stop_gradient():
     for p in field.parameters():
         assert p.grad is None
     assert any(not torch.equal(a, b) for a, b in zip(head.parameters(), head_before))
+
+
+def test_probe_reads_the_density_snapshot_along_w(device):
+    """probe(x, w)[:, k-1] = log(1 + sigma(x + k h w) h) with h = spacing * voxel; an affine density is
+    reproduced exactly by the trilinear lookup, so the known answer is analytic."""
+    gen = torch.Generator().manual_seed(5)
+    aabb = torch.tensor([[-1.0, -0.5, -1.5], [1.0, 1.5, 0.5]], device=device)
+    res = (9, 7, 11)
+    axes = [torch.linspace(float(aabb[0, i]), float(aabb[1, i]), res[i], device=device) for i in range(3)]
+    gx, gy, gz = torch.meshgrid(*axes, indexing="ij")
+
+    def sigma(p):
+        return 3.0 + 1.5 * p[..., 0] - 0.7 * p[..., 1] + 0.4 * p[..., 2]
+
+    dens = sigma(torch.stack([gx, gy, gz], -1))
+    head = VisibilityHead(aabb, resolution=4, feat_dim=2, probe_samples=5, probe_spacing=0.75).to(device)
+    head.set_probe(dens)
+    dens += 100.0  # set_probe copied it
+    n = 300
+    x = (aabb[0] + 0.2 + torch.rand(n, 3, generator=gen).to(device) * (aabb[1] - aabb[0] - 0.4)).contiguous()
+    w = unit(torch.randn(n, 3, generator=gen)).to(device)
+    h = 0.75 * min(float(aabb[1, i] - aabb[0, i]) / (res[i] - 1) for i in range(3))
+    assert abs(float(head.probe_step) - h) < 1e-6
+    got = head.probe(x, w)
+    assert got.shape == (n, 5)
+    for k in range(1, 6):
+        p = torch.minimum(torch.maximum(x + k * h * w, aabb[0]), aabb[1])
+        want = torch.log1p(sigma(p).clamp(min=0) * h)
+        torch.testing.assert_close(got[:, k - 1], want, rtol=1e-5, atol=1e-5)
+    v, d = head(x, w)
+    assert torch.isfinite(v).all() and torch.isfinite(d).all()
+
+
+def test_probe_head_round_trips_through_its_file(tmp_path):
+    """save_head/load_head keep the probe grid (whatever its shape) and so the head's answers; a head
+    file from before the probe existed (no probe keys in its config) still loads."""
+    import dataclasses
+
+    from gridnerf.config import VisibilityConfig
+    from gridnerf.visibility import head_from_config, load_head, save_head
+
+    torch.manual_seed(3)
+    aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    vc = VisibilityConfig(resolution=6, feat_dim=3, hidden=16, probe_samples=4)
+    head = head_from_config(vc, aabb)
+    head.set_probe(torch.rand(13, 10, 8) * 5)
+    save_head(head, vc, tmp_path / "v.pt")
+    loaded = load_head(tmp_path / "v.pt", aabb)
+    assert loaded.probe_density.shape == (13, 10, 8, 1)
+    x, w = torch.rand(50, 3) * 2 - 1, sample_directions(50, "cpu")
+    for a, b in zip(head(x, w), loaded(x, w)):
+        assert torch.equal(a, b)
+
+    old_vc = dataclasses.replace(vc, probe_samples=0)
+    old = head_from_config(old_vc, aabb)
+    state = {k: v for k, v in old.state_dict().items() if not k.startswith("probe_")}
+    cfg = {k: v for k, v in dataclasses.asdict(old_vc).items() if not k.startswith("probe_")}
+    torch.save({"format": "gridnerf-visibility", "version": 1, "head": state, "config": cfg, "extra": {}},
+               tmp_path / "old.pt")
+    legacy = load_head(tmp_path / "old.pt", aabb)
+    assert legacy.probe_samples == 0
+    for a, b in zip(old(x, w), legacy(x, w)):
+        assert torch.equal(a, b)
