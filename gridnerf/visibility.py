@@ -99,6 +99,9 @@ class VisibilityHead(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # the probe grid's shape follows the snapshot it was set from, not the constructor
         key = prefix + "probe_density"
+        if not self.probe_samples:  # files from before the probe have no (here unused) probe buffers
+            for name in ("probe_density", "probe_step"):
+                state_dict.setdefault(prefix + name, getattr(self, name))
         if key in state_dict:
             self.probe_density = torch.empty_like(state_dict[key], device=self.probe_density.device)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
@@ -434,7 +437,13 @@ class JointDistillation:
                 "distiller": self.distiller.state_dict() if self.distiller is not None else None}
 
     def load_state_dict(self, state: dict, field=None, rng: bool = True) -> None:
-        """Restore state_dict(); rng=False keeps this generator (e.g. a checkpoint from another device type)."""
+        """Restore state_dict(); rng=False keeps this generator (e.g. a checkpoint from another device type).
+        A checkpoint from before the near-field probe continues its head without one (probe_samples 0)."""
+        if self.cfg.probe_samples and "probe_density" not in state["head"]:
+            import dataclasses
+
+            self.cfg = dataclasses.replace(self.cfg, probe_samples=0)
+            self.head = head_from_config(self.cfg, self.head.aabb.cpu()).to(self.head.aabb.device)
         self.head.load_state_dict(state["head"])
         if field is not None:
             self.field = field
@@ -487,10 +496,7 @@ def load_head(path, aabb: torch.Tensor, device="cpu") -> VisibilityHead:
     known.setdefault("probe_samples", 0)  # heads saved before the probe existed have none
     try:
         head = head_from_config(VisibilityConfig(**known), aabb).to(device)
-        saved = state["head"]
-        if not head.probe_samples:  # an older file has no (unused) probe buffers
-            saved = {**{k: v for k, v in head.state_dict().items() if k.startswith("probe_")}, **saved}
-        head.load_state_dict(saved)
+        head.load_state_dict(state["head"])
     except (RuntimeError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: visibility head does not match its stored config "
                               f"({' '.join(str(e).split())[:160]})") from None

@@ -135,6 +135,27 @@ def test_resume_continues_the_head(tmp_path, scene):
                                rtol=1e-4, atol=1e-5)
 
 
+def test_checkpoint_from_before_the_probe_resumes_without_one(tmp_path, scene):
+    """A checkpoint whose head has no near-field probe (older runs: their config.toml has no
+    probe_samples, so today's default 8 applies) restores its head as it was and trains on."""
+    old = trainer(cfg(*JOINT, "visibility.probe_samples=0"), scene)
+    old.train(steps=6)
+    save_checkpoint(old, tmp_path / "c.pt")
+    state = load_checkpoint(tmp_path / "c.pt")
+    for k in [k for k in state["visibility"]["head"] if k.startswith("probe_")]:
+        del state["visibility"]["head"][k]  # as written before the probe existed
+    resumed = trainer(cfg(*JOINT), scene)
+    assert resumed.visibility.cfg.probe_samples == 8
+    restore_trainer(resumed, state, tmp_path / "c.pt")
+    vis = resumed.visibility
+    assert vis.cfg.probe_samples == 0 and vis.head.probe_samples == 0 and vis.distiller.head is vis.head
+    for k, v in old.visibility.head.state_dict().items():
+        if not k.startswith("probe_"):
+            assert torch.equal(v, vis.head.state_dict()[k]), k
+    resumed.train(steps=8)
+    assert vis.steps == 6
+
+
 def test_resume_refuses_a_checkpoint_without_the_head(tmp_path, scene):
     plain = trainer(cfg(), scene)
     plain.train(steps=3)
