@@ -247,7 +247,8 @@ def cmd_relight(args) -> int:
         return 0
     n = len(split) if not args.max_views else min(args.max_views, len(split))
     for i in range(n):
-        write_png(split.names[i] if split.names else f"{args.split}_{i:03d}", render(i, light))
+        # numbered as `gridnerf render` numbers its views: dataset names are paths ("./test/r_0")
+        write_png(f"{args.split}_{i:03d}", render(i, light))
     print(f"relit {n} {args.split} views under {args.light} ({args.visibility} visibility) -> {out_dir}")
     return 0
 

@@ -3,8 +3,11 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
+
+import numpy as np
 
 from gridnerf import cli
 
@@ -35,3 +38,26 @@ def assert_error(result, *needles, code=2):
     for n in needles:
         assert n in lines[0], (n, lines[0])
     return lines[0]
+
+
+def write_png(path: Path, size=(8, 8), seed=0):
+    """A random RGB PNG of size (width, height) at path (folders created)."""
+    import imageio.v3 as iio
+
+    rng = np.random.default_rng(seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8))
+
+
+def make_blender(root: Path, n_train=3, n_test=2) -> Path:
+    """A tiny NeRF-Synthetic (Blender) dataset of random 8x8 images under root; frame paths like ./test/r_0."""
+    from gridnerf.data.procedural import fibonacci_sphere, look_at
+
+    for split, n in (("train", n_train), ("test", n_test)):
+        c2w = look_at(fibonacci_sphere(n, 4.0, 0.3 if split == "test" else 0.0)).tolist()
+        frames = []
+        for i in range(n):
+            write_png(root / split / f"r_{i}.png", seed=i + (100 if split == "test" else 0))
+            frames.append({"file_path": f"./{split}/r_{i}", "transform_matrix": c2w[i]})
+        (root / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": 0.69, "frames": frames}))
+    return root

@@ -22,7 +22,7 @@ import torch
 from gridnerf import cli
 from gridnerf.checkpoint import load_checkpoint
 
-from helpers import assert_error, gridnerf, snapshot
+from helpers import assert_error, gridnerf, make_blender, snapshot, write_png as _write_png
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--config", "tiny", "--no-progress"]  # 120 steps, 32x32 images: a few seconds
@@ -330,27 +330,6 @@ def test_shipped_plugins_are_registered():
 
 
 # --------------------------------------------------------------------------- bad input: data
-
-def _write_png(path: Path, size=(8, 8), seed=0):
-    import imageio.v3 as iio
-
-    rng = np.random.default_rng(seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(path, rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8))
-
-
-def make_blender(root: Path, n_train=3, n_test=2) -> Path:
-    from gridnerf.data.procedural import fibonacci_sphere, look_at
-
-    for split, n in (("train", n_train), ("test", n_test)):
-        c2w = look_at(fibonacci_sphere(n, 4.0, 0.3 if split == "test" else 0.0)).tolist()
-        frames = []
-        for i in range(n):
-            _write_png(root / split / f"r_{i}.png", seed=i + (100 if split == "test" else 0))
-            frames.append({"file_path": f"./{split}/r_{i}", "transform_matrix": c2w[i]})
-        (root / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": 0.69, "frames": frames}))
-    return root
-
 
 @pytest.fixture
 def bad_data(tmp_path):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import assert_error, gridnerf, snapshot
+from helpers import assert_error, gridnerf, make_blender, snapshot
 
 TINY = ["--config", "tiny", "--no-progress"]
 DISTILL = ["--steps", "40", "--batch", "512", "--eval-pairs", "2000"]
@@ -228,3 +228,16 @@ def test_bad_distill_arguments(plain_run, args, needle):
     before = snapshot(plain_run)
     assert_error(gridnerf("distill", plain_run, *args), needle)
     assert snapshot(plain_run) == before
+
+
+def test_relight_a_dataset_run_numbers_its_views(tmp_path):
+    """A Blender dataset's view names are paths ("./test/r_0"): relight numbers its PNGs as render does."""
+    data = make_blender(tmp_path / "data", n_train=3, n_test=2)
+    run = tmp_path / "run"
+    rc, _, err = gridnerf("train", "--config", "tiny", "--data", data, "--out", run, "--steps", "4", "--no-progress")
+    assert rc == 0, err
+    rc, _, err = gridnerf("distill", run, "--steps", "3", "--batch", "256", "--eval-pairs", "500")
+    assert rc == 0, err
+    rc, out, err = gridnerf("relight", run, "--light", "dir:40,20")
+    assert rc == 0, err
+    assert sorted(relit(run)) == ["test_000.png", "test_001.png"]
