@@ -280,6 +280,29 @@ def test_render_each_view_off_screen(trained, level, tmp_path, what, no_display)
         assert (left[:, 1] > 0.15).mean() > 0.02
 
 
+def test_visibility_view_shows_the_head_relight_uses(trained, tmp_path, monkeypatch):
+    """RUN/visibility.pt (what `gridnerf relight` reads; `gridnerf distill` replaces it) wins over the
+    checkpoint's joint head; without the file the joint head is shown."""
+    from types import SimpleNamespace
+
+    from gridnerf.config import VisibilityConfig
+    from gridnerf.visibility import head_from_config, save_head
+    from gridnerf.viz.command import _visibility_head
+
+    vc = VisibilityConfig(resolution=6, feat_dim=3, hidden=16, layers=2, probe_samples=0)
+    torch.manual_seed(0)
+    joint, distilled = head_from_config(vc, trained.aabb), head_from_config(vc, trained.aabb)
+    monkeypatch.setattr(trained, "visibility", SimpleNamespace(head=joint), raising=False)
+    head, source = _visibility_head(trained, tmp_path)
+    assert head is joint and source == "joint"
+    save_head(distilled, vc, tmp_path / "visibility.pt")
+    head, source = _visibility_head(trained, tmp_path)
+    assert source == "visibility.pt"
+    x = torch.rand(20, 3) * 0.5
+    w = torch.nn.functional.normalize(torch.randn(20, 3), dim=-1)
+    assert torch.equal(head(x, w)[0], distilled(x, w)[0]) and not torch.equal(head(x, w)[0], joint(x, w)[0])
+
+
 def test_visibility_shows_the_nerv_head_beside_the_march(trained, tmp_path, monkeypatch, no_display):
     from types import SimpleNamespace
 

@@ -590,14 +590,15 @@ class _View:
 
 
 def _visibility_head(trainer, run_path=None):
-    """(the run's NeRV visibility head, where it came from), or (None, None): the head trained jointly
-    (trainer.visibility.head), else one distilled afterwards into RUN/visibility.pt (`gridnerf distill`)."""
-    joint = getattr(trainer, "visibility", None)
-    head = getattr(joint, "head", joint)
-    if head is not None and callable(head):
-        return head, "joint"
+    """(the run's NeRV visibility head, where it came from), or (None, None): RUN/visibility.pt when there
+    is one (the head `gridnerf relight` uses: written by joint training, replaced by `gridnerf distill`),
+    else the head the checkpoint trains jointly (trainer.visibility.head)."""
     if run_path is not None and (Path(run_path) / "visibility.pt").is_file():
         from ..visibility import load_head
 
         return load_head(Path(run_path) / "visibility.pt", trainer.aabb, trainer.device), "visibility.pt"
+    joint = getattr(trainer, "visibility", None)
+    head = getattr(joint, "head", joint)
+    if head is not None and callable(head):
+        return head, "joint"
     return None, None
