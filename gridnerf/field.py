@@ -57,11 +57,15 @@ class VoxelField(nn.Module):
         super()._load_from_state_dict(*args, **kwargs)
         self._set_voxel_scale()  # the box or the grid may have changed
 
+    def _scale(self) -> torch.Tensor:
+        """The voxel scale [3] (float64), re-derived when the grid was replaced (upsampled, moved)."""
+        if self._scale_key != (self.resolution, self.grid.device):
+            self._set_voxel_scale()
+        return self._voxel_scale
+
     def to_voxel(self, x: torch.Tensor) -> torch.Tensor:
         """World points [N, 3] -> voxel coordinates [N, 3] (0 .. res-1 across the box)."""
-        if self._scale_key != (self.resolution, self.grid.device):  # the grid was replaced
-            self._set_voxel_scale()
-        return (x - self.aabb[0].to(x)) * self._voxel_scale.to(x)
+        return (x - self.aabb[0].to(x)) * self._scale().to(x)
 
     def _decode_density(self, feats: torch.Tensor):
         h = self.density_net(feats)
@@ -92,7 +96,8 @@ class VoxelField(nn.Module):
         self.grid = nn.Parameter(new.contiguous())  # to_voxel re-derives its scale for the new size
 
     def voxel_size(self) -> torch.Tensor:
-        return (self.aabb[1] - self.aabb[0]) / (self._voxel_scale.new_tensor(self.resolution) - 1)
+        """[3] voxel side lengths, the inverse of the voxel scale (no host-to-device copy)."""
+        return (1.0 / self._scale()).to(self.aabb.dtype)
 
 
 def grid_tv(grid: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
