@@ -47,12 +47,6 @@ def _timed(fn, dev, repeat=3):
     return best
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
 def _distill(head, grid, surf, steps, batch, dev, seed):
     """`steps` distillation steps of head against grid on surface rays surf = (o, d, depth, opacity)."""
     from gridnerf.visibility import Distiller
@@ -169,10 +163,11 @@ def main(argv=None):
     from gridnerf.metrics import psnr
     from gridnerf.relight import directional_light, head_visibility, march_visibility, relight_view
     from gridnerf.render import render_rays
-    from gridnerf.visibility import VisibilityHead, evaluate_head, head_from_config, points_from_rays, \
-        sample_directions
+    from gridnerf.train import resolve_device
+    from gridnerf.visibility import VisibilityHead, evaluate_head, head_from_config
+    from gridnerf.visibility_cli import held_out_pairs
 
-    dev = _device(args.device)
+    dev = resolve_device(args.device)
     setup = _run_setup if args.run else _analytic_setup
     field, aabb, step, estimator, grid, views, (o, d), background, h, head, source, vc = setup(args, dev)
     with torch.no_grad():
@@ -188,9 +183,7 @@ def main(argv=None):
         head.eval()
 
     held = torch.Generator(device=dev).manual_seed(99)
-    x = points_from_rays(*surf, args.pairs, 2.0 * grid.step, held)
-    x = torch.minimum(torch.maximum(x, grid.aabb[0]), grid.aabb[1]).contiguous()
-    w = sample_directions(x.shape[0], dev, held).contiguous()
+    x, w = held_out_pairs(grid, surf, args.pairs, 2.0 * grid.step, held)
     stats = evaluate_head(head, grid, x, w)
     query = head_visibility(head, args.chunk)
     with torch.no_grad():

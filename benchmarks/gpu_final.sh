@@ -17,9 +17,7 @@ if [[ " $PARTS " == *" bench "* ]]; then
     timeout "${BENCH_S:-400}" bash benchmarks/gpu_bench.sh lego
 fi
 if [[ " $PARTS " == *" tests "* ]]; then
-  timeout "${TEST_S:-80}" python3 -P -m pytest -q -k cuda -p no:cacheprovider tests/test_kernels.py \
-    tests/test_render.py tests/test_march.py tests/test_occupancy.py tests/test_visibility.py \
-    tests/test_encoding.py tests/test_joint_visibility.py 2>&1 | tee "$OUT/tests_cuda.log" | tail -12
+  timeout "${TEST_S:-80}" bash benchmarks/gpu_bench.sh tests
 fi
 if [[ " $PARTS " == *" nerv "* ]]; then
   timeout "${NERV_S:-240}" sh -c "python3 -P -m gridnerf train --config lego --data /tmp/lego_400 --device cuda \

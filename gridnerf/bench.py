@@ -122,12 +122,11 @@ def plot(bench: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _train_curve(name, cfg, scene, budgets, eval_views, bench, curves, save, log):
+def _train_curve(name, cfg, scene, budgets, eval_views, bench, save, log):
     """Time-to-PSNR of one variant into bench["time_to_psnr"][name] (saved); returns its trainer."""
     res = time_to_psnr(cfg, scene, budgets, eval_views, progress=lambda p: log(f"  {name}: {p}"))
-    curves[name] = res["points"]
+    bench.setdefault("time_to_psnr", {})[name] = res["points"]
     bench[f"compile_seconds_{name}"] = res["compile_seconds"]
-    bench["time_to_psnr"] = curves
     save()
     return res["trainer"]
 
@@ -142,11 +141,10 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
     def save():
         (out / "bench.json").write_text(json.dumps(bench, indent=2))
 
-    curves = {}
     pending = []  # variants trained after the renders: a run cut off by a time limit keeps those first
     if trainer is None:
         log(f"bench: training (skipping) for budgets {budgets} s")
-        trainer = _train_curve("skipping", cfg, scene, budgets, eval_views, bench, curves, save, log)
+        trainer = _train_curve("skipping", cfg, scene, budgets, eval_views, bench, save, log)
         if cfg.occupancy.enabled and compare_dense:
             pending.append(("no_skipping", replace(cfg, occupancy=replace(cfg.occupancy, enabled=False))))
     bench["device"] = str(trainer.device)
@@ -167,11 +165,10 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
         bench["psnr_loss"] = (sum(dense["per_view_psnr"][:k]) - sum(acc["per_view_psnr"][:k])) / k
         bench["skipped_fraction"] = 1.0 - acc["samples_per_ray"] / max(dense["samples_per_ray"], 1e-9)
     save()
+    del trainer  # free the first run's memory before the other variants train; its numbers are in `bench`
     for name, vcfg in pending:
         log(f"bench: training ({name}) for budgets {budgets} s")
-        del trainer  # free the first run's memory; its numbers are in `bench`
-        trainer = _train_curve(name, vcfg, scene, budgets, eval_views, bench, curves, save, log)
-    save()
+        _train_curve(name, vcfg, scene, budgets, eval_views, bench, save, log)
     plot(bench, out / "bench.png")
     return bench
 

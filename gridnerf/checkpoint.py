@@ -240,7 +240,7 @@ def restore_trainer(trainer, state: dict, path: Path | str = "checkpoint", rng: 
             _load_budget(budget, state["budget"])
         vis = getattr(trainer, "visibility", None)
         if vis is not None and state.get("visibility") is not None:
-            vis.load_state_dict(state["visibility"], field=field, rng=False)
+            vis.load_state_dict(state["visibility"])
         elif vis is not None and rng:  # resuming would restart the head silently; eval/render need no head
             raise CheckpointError(f"{path}: the config distills a visibility head but the checkpoint has none")
     except CheckpointError:

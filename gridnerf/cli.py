@@ -374,12 +374,18 @@ def orbit_cameras(split, aabb, frames: int, elevation_deg: float | None = None):
     return Cameras(c2w.float(), intr, cams.width, cams.height)
 
 
-def write_video(path: Path, frames: list, fps: int) -> None:
-    """H.264 mp4 via imageio-ffmpeg (frames: [H, W, 3] uint8), written atomically; odd sizes are padded."""
-    import imageio_ffmpeg
+def write_video(path: Path, frames: list, fps: int, frames_dir=None) -> None:
+    """H.264 mp4 via imageio-ffmpeg (frames: [H, W, 3] uint8), written atomically; odd sizes are padded.
+    A missing or failing ffmpeg is one GridNerfError line (naming frames_dir, where the PNGs are, if given)."""
     import numpy as np
 
     path = Path(path)
+    kept = f"; the {len(frames)} frames are in {frames_dir} as PNGs" if frames_dir is not None else ""
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        raise GridNerfError(f"{path}: cannot write the mp4: imageio-ffmpeg is not installed (pip install "
+                            f"imageio-ffmpeg){kept}") from None
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w = frames[0].shape[:2]
     ph, pw = h + h % 2, w + w % 2
@@ -394,6 +400,11 @@ def write_video(path: Path, frames: list, fps: int) -> None:
             writer.send(np.ascontiguousarray(f))
         writer.close()
         os.replace(tmp, path)
+    except (RuntimeError, BrokenPipeError) as e:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        msg = " ".join(str(e).split())[:160] or type(e).__name__
+        raise GridNerfError(f"{path}: ffmpeg could not write the mp4 ({msg}){kept}") from None
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
@@ -438,7 +449,7 @@ def cmd_render(args) -> int:
         atomic_write_bytes(run.renders / f"{prefix}_{i:03d}.png", iio.imwrite("<bytes>", u8, extension=".png"))
     video = Path(args.video) if args.video else (run.renders / "orbit.mp4" if args.orbit else None)
     if video is not None:
-        write_video(video, frames, args.fps)
+        write_video(video, frames, args.fps, frames_dir=run.renders)
     print(f"rendered {n} {prefix} views -> {run.renders}" + (f", video {video}" if video else ""))
     return 0
 
@@ -574,11 +585,9 @@ def _register_plugins(sub, common):
             continue
         register(sub)
         for p in sub.choices.values():  # plugins take the common options after their command too
-            if not any("--debug" in a.option_strings for a in p._actions):
-                p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-            if not any("--threads" in a.option_strings for a in p._actions):
-                p.add_argument("--threads", type=int, metavar="N", default=argparse.SUPPRESS,
-                               help="CPU threads for torch (default: $GRIDNERF_THREADS, else the idle cores)")
+            for action in common._actions:  # what parents=[common] does
+                if not any(o in p._option_string_actions for o in action.option_strings):
+                    p._add_action(action)
 
 
 def _stub(sub, names: str, module: str, error: Exception):

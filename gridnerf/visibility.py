@@ -82,12 +82,13 @@ class VisibilityHead(nn.Module):
         return tuple(self.grid.shape[:3])
 
     @torch.no_grad()
-    def set_probe(self, density: torch.Tensor) -> None:
-        """Use the vertex density grid [X, Y, Z] over this head's box as the probe (copied, detached)."""
+    def set_probe(self, density: torch.Tensor, copy: bool = True) -> None:
+        """Use the vertex density grid [X, Y, Z] over this head's box as the probe (detached; copied unless
+        copy=False: the Distiller hands over its snapshot, which nothing writes in place)."""
         if not self.probe_samples:
             return
         dens = density.detach().float().reshape(*density.shape[:3], 1).contiguous().to(self.aabb.device)
-        self.probe_density = dens.clone()
+        self.probe_density = dens.clone() if copy else dens
         self._set_probe_voxel()
         self.probe_step = (self.probe_spacing * self._probe_voxel.min()).reshape(())
 
@@ -220,6 +221,15 @@ class MarchGrid:
         f.density = density_fn
         return MarchGrid.from_field(f, resolution, step=step, eps=eps, threshold=threshold)
 
+    def state_dict(self) -> dict:
+        return {"density": self.density, "occupancy": self.occupancy, "aabb": self.aabb, "step": float(self.step),
+                "eps": float(self.eps)}
+
+    @staticmethod
+    def from_state(g: dict, device) -> "MarchGrid":
+        return MarchGrid(g["density"].to(device), g["occupancy"].to(device), g["aabb"].to(device), float(g["step"]),
+                         float(g["eps"]))
+
     def march(self, x: torch.Tensor, w: torch.Tensor, t_max: torch.Tensor | None = None,
               skip: bool = True, return_samples: bool = False):
         return visibility_march(self.density, self.aabb, x.float(), w.float(), self.step,
@@ -263,7 +273,7 @@ class Distiller:
         self.field = field
         self.grid_resolution = grid_resolution
         self.grid = grid if grid is not None else MarchGrid.from_field(field, grid_resolution)
-        head.set_probe(self.grid.density)
+        head.set_probe(self.grid.density, copy=False)
         self.weight = weight
         self.batch = batch
         self.uniform_fraction = uniform_fraction
@@ -286,7 +296,7 @@ class Distiller:
         same = self.grid_resolution is not None or tuple(self.grid.density.shape) == tuple(self.field.resolution)
         self.grid = MarchGrid.from_field(self.field, self.grid_resolution, step=self.grid.step if same else None,
                                          eps=self.grid.eps)
-        self.head.set_probe(self.grid.density)
+        self.head.set_probe(self.grid.density, copy=False)
 
     def sample(self, rays=None):
         """(x [B, 3] inside the box, w [B, 3] unit) for one step; rays as in step()."""
@@ -325,17 +335,13 @@ class Distiller:
     def state_dict(self) -> dict:
         """Optimiser, step count, non-finite counter and the density snapshot (not the head's parameters
         nor the generator: their owner saves those)."""
-        g = self.grid
         return {"optimizer": self.optimizer.state_dict(), "steps": int(self.steps), "non_finite": self.non_finite,
-                "grid": {"density": g.density, "occupancy": g.occupancy, "aabb": g.aabb, "step": float(g.step),
-                         "eps": float(g.eps)}}
+                "grid": self.grid.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         dev = self.head.grid.device
-        g = state["grid"]
-        self.grid = MarchGrid(g["density"].to(dev), g["occupancy"].to(dev), g["aabb"].to(dev), float(g["step"]),
-                              float(g["eps"]))
-        self.head.set_probe(self.grid.density)
+        self.grid = MarchGrid.from_state(state["grid"], dev)
+        self.head.set_probe(self.grid.density, copy=False)
         self.optimizer.load_state_dict(state["optimizer"])
         self.steps = int(state["steps"])
         self.non_finite = state["non_finite"].to(dev).reshape(()).clone()
@@ -358,6 +364,16 @@ def evaluate_head(head: VisibilityHead, grid: MarchGrid, x: torch.Tensor, w: tor
 
 
 # ----------------------------------------------------------------------------------------- from config / runs
+
+def config_of_saved_head(vc, head_state: dict):
+    """vc as a saved head state was built: probe_samples 0 when the state has no probe buffers (heads
+    and checkpoints from before the near-field probe)."""
+    if vc.probe_samples and "probe_step" not in head_state:
+        import dataclasses
+
+        return dataclasses.replace(vc, probe_samples=0)
+    return vc
+
 
 def head_from_config(vc, aabb: torch.Tensor) -> VisibilityHead:
     """A VisibilityHead from a VisibilityConfig ([visibility] section)."""
@@ -389,12 +405,11 @@ class JointDistillation:
     Checkpoints carry state_dict() (head, optimiser, snapshot, generator): a resumed run continues it.
     """
 
-    def __init__(self, vc, field, aabb: torch.Tensor, generator: torch.Generator | None = None, seed: int = 0):
+    def __init__(self, vc, field, aabb: torch.Tensor, seed: int = 0):
         self.cfg = vc
         self.head = seeded_head(vc, aabb, seed)
         self.field = field
-        self.generator = generator if generator is not None else \
-            torch.Generator(device=aabb.device).manual_seed(seed)
+        self.generator = torch.Generator(device=aabb.device).manual_seed(seed)
         self.distiller: Distiller | None = None
         self.last_loss: torch.Tensor | None = None
 
@@ -428,34 +443,32 @@ class JointDistillation:
             return None
         if self.distiller is None:
             self.distiller = self._make_distiller(trainer.field)
-        self.distiller.field = trainer.field
         self.last_loss = self.distiller.step((rays_o, rays_d, out.depth, out.opacity))
         return self.last_loss
 
     def state_dict(self) -> dict:
-        return {"head": self.head.state_dict(), "generator": self.generator.get_state(),
+        head = self.head.state_dict()
+        if self.distiller is not None and self.head.probe_samples:
+            del head["probe_density"]  # the distiller's snapshot (saved there); load_state_dict puts it back
+        return {"head": head, "generator": self.generator.get_state(),
                 "distiller": self.distiller.state_dict() if self.distiller is not None else None}
 
-    def load_state_dict(self, state: dict, field=None, rng: bool = True) -> None:
-        """Restore state_dict(); rng=False keeps this generator (e.g. a checkpoint from another device type).
+    def load_state_dict(self, state: dict) -> None:
+        """Restore state_dict() but the generator (restore_trainer sets it with the other RNG states).
         A checkpoint from before the near-field probe continues its head without one (probe_samples 0)."""
-        if self.cfg.probe_samples and "probe_density" not in state["head"]:
-            import dataclasses
-
-            self.cfg = dataclasses.replace(self.cfg, probe_samples=0)
-            self.head = head_from_config(self.cfg, self.head.aabb.cpu()).to(self.head.aabb.device)
-        self.head.load_state_dict(state["head"])
-        if field is not None:
-            self.field = field
+        head = dict(state["head"])
         ds = state.get("distiller")
+        vc = config_of_saved_head(self.cfg, head)
+        if vc is not self.cfg:
+            self.cfg = vc
+            self.head = head_from_config(vc, self.head.aabb.cpu()).to(self.head.aabb.device)
+        if ds is not None and self.head.probe_samples:
+            head.setdefault("probe_density", ds["grid"]["density"].float()[..., None])
+        self.head.load_state_dict(head)
         self.distiller = None
         if ds is not None:
-            g = ds["grid"]
-            grid = MarchGrid(g["density"], g["occupancy"], g["aabb"], float(g["step"]), float(g["eps"]))
-            self.distiller = self._make_distiller(self.field, grid)
+            self.distiller = self._make_distiller(self.field, MarchGrid.from_state(ds["grid"], self.head.grid.device))
             self.distiller.load_state_dict(ds)
-        if rng and state.get("generator") is not None:
-            self.generator.set_state(state["generator"].cpu())
 
 
 def save_head(head: VisibilityHead, vc, path, extra: dict | None = None) -> None:
@@ -493,9 +506,8 @@ def load_head(path, aabb: torch.Tensor, device="cpu") -> VisibilityHead:
             or not isinstance(state.get("config"), dict) or not isinstance(state.get("head"), dict):
         raise CheckpointError(f"{path}: not a gridnerf visibility head")
     known = {k: v for k, v in state["config"].items() if k in VisibilityConfig.__dataclass_fields__}
-    known.setdefault("probe_samples", 0)  # heads saved before the probe existed have none
     try:
-        head = head_from_config(VisibilityConfig(**known), aabb).to(device)
+        head = head_from_config(config_of_saved_head(VisibilityConfig(**known), state["head"]), aabb).to(device)
         head.load_state_dict(state["head"])
     except (RuntimeError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: visibility head does not match its stored config "

@@ -62,17 +62,23 @@ def _surface_rays(trainer, n: int):
     return o, d, out.depth, out.opacity
 
 
-def held_out_stats(head, grid, rays, pairs: int, jitter: float, generator) -> dict:
-    """evaluate_head on `pairs` (x, w): x near the surfaces seen by `rays` (o, d, depth, opacity), w
-    uniform on the sphere; all randomness from `generator`."""
+def held_out_pairs(grid, rays, pairs: int, jitter: float, generator):
+    """`pairs` (x, w) [pairs, 3]: x near the surfaces seen by `rays` (o, d, depth, opacity), clamped to the
+    grid's box, w uniform on the sphere; all randomness from `generator`."""
     import torch
 
-    from .visibility import evaluate_head, points_from_rays, sample_directions
+    from .visibility import points_from_rays, sample_directions
 
     x = points_from_rays(*rays, pairs, jitter, generator)
     x = torch.minimum(torch.maximum(x, grid.aabb[0]), grid.aabb[1])
-    w = sample_directions(x.shape[0], x.device, generator)
-    return evaluate_head(head, grid, x, w)
+    return x, sample_directions(x.shape[0], x.device, generator)
+
+
+def held_out_stats(head, grid, rays, pairs: int, jitter: float, generator) -> dict:
+    """evaluate_head on held_out_pairs(grid, rays, pairs, jitter, generator)."""
+    from .visibility import evaluate_head
+
+    return evaluate_head(head, grid, *held_out_pairs(grid, rays, pairs, jitter, generator))
 
 
 def _summary(stats: dict, seconds: float | None, path) -> str:
@@ -164,29 +170,13 @@ def save_joint_head(trainer, run, pairs: int = 1 << 15, n_rays: int = 1 << 14) -
     return line
 
 
-def _write_video(path, frames, fps, out_dir) -> None:
-    """cli.write_video, with a missing or failing ffmpeg as one GridNerfError line."""
-    from .cli import write_video
-    from .errors import GridNerfError
-
-    try:
-        write_video(path, frames, fps)
-    except ImportError:
-        raise GridNerfError(f"{path}: cannot write the mp4: imageio-ffmpeg is not installed (pip install "
-                            f"imageio-ffmpeg); the {len(frames)} frames are in {out_dir} as PNGs") from None
-    except (RuntimeError, BrokenPipeError) as e:
-        msg = " ".join(str(e).split())[:160] or type(e).__name__
-        raise GridNerfError(f"{path}: ffmpeg could not write the mp4 ({msg}); the {len(frames)} frames are in "
-                            f"{out_dir} as PNGs") from None
-
-
 def cmd_relight(args) -> int:
     import imageio.v3 as iio
     import numpy as np
     import torch
 
     from .checkpoint import atomic_write_bytes
-    from .cli import load_run
+    from .cli import load_run, write_video
     from .errors import GridNerfError
     from .relight import head_visibility, light_orbit, march_visibility, parse_light, relight_view
     from .rundir import RunDir
@@ -241,7 +231,7 @@ def cmd_relight(args) -> int:
             frames.append(render(0, lt))
             write_png(f"light_orbit_{k:03d}", frames[-1])
         video = out_dir / "light_orbit.mp4"
-        _write_video(video, frames, args.fps, out_dir)
+        write_video(video, frames, args.fps, frames_dir=out_dir)
         print(f"relit view 0 of {args.split} under {len(frames)} light directions ({args.visibility} visibility) "
               f"-> {out_dir}/light_orbit_*.png, {video}")
         return 0
@@ -253,4 +243,4 @@ def cmd_relight(args) -> int:
     return 0
 
 
-__all__ = ["register", "cmd_distill", "cmd_relight", "save_joint_head", "held_out_stats"]
+__all__ = ["register", "cmd_distill", "cmd_relight", "save_joint_head", "held_out_pairs", "held_out_stats"]

@@ -61,3 +61,12 @@ def make_blender(root: Path, n_train=3, n_test=2) -> Path:
             frames.append({"file_path": f"./{split}/r_{i}", "transform_matrix": c2w[i]})
         (root / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": 0.69, "frames": frames}))
     return root
+
+
+def decode_mp4(path: Path):
+    """(metadata, [H, W, 3] uint8 frames) of an mp4, decoded by imageio-ffmpeg."""
+    import imageio_ffmpeg
+
+    gen = imageio_ffmpeg.read_frames(str(path))
+    meta = gen.__next__()
+    return meta, [np.frombuffer(f, np.uint8).reshape(meta["size"][1], meta["size"][0], 3) for f in gen]

@@ -22,7 +22,7 @@ import torch
 from gridnerf import cli
 from gridnerf.checkpoint import load_checkpoint
 
-from helpers import assert_error, gridnerf, make_blender, snapshot, write_png as _write_png
+from helpers import assert_error, decode_mp4, gridnerf, make_blender, snapshot, write_png as _write_png
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--config", "tiny", "--no-progress"]  # 120 steps, 32x32 images: a few seconds
@@ -87,15 +87,6 @@ def test_eval_other_split_writes_its_own_file(tiny_run):
     assert m["split"] == "train" and len(m["per_view"]) == 2
 
 
-def _decode_mp4(path: Path):
-    import imageio_ffmpeg
-
-    gen = imageio_ffmpeg.read_frames(str(path))
-    meta = gen.__next__()
-    frames = [np.frombuffer(f, np.uint8).reshape(meta["size"][1], meta["size"][0], 3) for f in gen]
-    return meta, frames
-
-
 def test_render_split_pngs_and_video(tiny_run, tmp_path):
     import imageio.v3 as iio
 
@@ -106,7 +97,7 @@ def test_render_split_pngs_and_video(tiny_run, tmp_path):
     assert [p.name for p in pngs] == ["test_000.png", "test_001.png"]
     img = iio.imread(pngs[0])
     assert img.shape == (32, 32, 3) and img.dtype == np.uint8 and img.std() > 1
-    meta, frames = _decode_mp4(video)
+    meta, frames = decode_mp4(video)
     assert len(frames) == 2 and frames[0].shape == (32, 32, 3)
     # the video shows the rendered image (lossy codec: loose)
     assert np.abs(frames[0].astype(float) - img.astype(float)).mean() < 20
@@ -116,7 +107,7 @@ def test_render_orbit(tiny_run):
     rc, out, err = gridnerf("render", tiny_run, "--orbit", "--frames", "3")
     assert rc == 0, err
     assert len(list((tiny_run / "renders").glob("orbit_*.png"))) == 3
-    meta, frames = _decode_mp4(tiny_run / "renders" / "orbit.mp4")
+    meta, frames = decode_mp4(tiny_run / "renders" / "orbit.mp4")
     assert len(frames) == 3
 
 

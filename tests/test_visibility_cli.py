@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import assert_error, gridnerf, make_blender, snapshot
+from helpers import assert_error, decode_mp4, gridnerf, make_blender, snapshot
 
 TINY = ["--config", "tiny", "--no-progress"]
 DISTILL = ["--steps", "40", "--batch", "512", "--eval-pairs", "2000"]
@@ -117,14 +117,6 @@ def test_relight_point_and_environment_lights(run, tmp_path):
     assert np.abs(env.astype(float) - point.astype(float)).mean() > 1.0
 
 
-def _decode_mp4(path: Path):
-    import imageio_ffmpeg
-
-    gen = imageio_ffmpeg.read_frames(str(path))
-    meta = gen.__next__()
-    return meta, [np.frombuffer(f, np.uint8).reshape(meta["size"][1], meta["size"][0], 3) for f in gen]
-
-
 def test_relight_orbit_light_writes_frames_and_mp4(run):
     pytest.importorskip("imageio_ffmpeg")
     rc, out, err = gridnerf("relight", run, "--light", "dir:60,0", "--orbit-light", "4", "--fps", "4")
@@ -134,7 +126,7 @@ def test_relight_orbit_light_writes_frames_and_mp4(run):
     frames = relit(run)
     assert sorted(frames) == [f"light_orbit_{k:03d}.png" for k in range(4)]
     assert np.abs(frames["light_orbit_000.png"].astype(float) - frames["light_orbit_002.png"]).mean() > 1.0
-    meta, decoded = _decode_mp4(video)
+    meta, decoded = decode_mp4(video)
     assert len(decoded) == 4 and decoded[0].shape == (32, 32, 3)
     assert np.abs(decoded[0].astype(float) - frames["light_orbit_000.png"]).mean() < 20  # lossy codec
 
