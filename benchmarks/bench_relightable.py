@@ -51,11 +51,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads)
-    dev = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                       ("cpu" if args.device == "auto" else args.device))
-    import gridnerf.data  # noqa: F401  (import order: data before reference)
     from gridnerf.data.relightable import make_relightable_scene
     from gridnerf.relight_train import train_relightable
+    from gridnerf.train import resolve_device
+
+    dev = resolve_device(args.device)
 
     kw = {k: getattr(args, k) for k in ("steps", "hull_steps", "batch_rays", "resolution", "distill_steps",
                                         "geometry")}

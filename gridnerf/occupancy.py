@@ -14,7 +14,7 @@ import torch
 import warp as wp
 from torch import nn
 
-from .data.rays import ray_aabb_intersect
+from .data.rays import ray_aabb_intersect, project
 from .kernels import march as march_kernels
 from .kernels import occupancy as occ_kernels
 from .ops import _alloc, launch
@@ -315,13 +315,8 @@ class OccupancyGrid(nn.Module):
         c2w = c2w.to(centres)
         intrinsics = intrinsics.to(centres)
         for i in range(c2w.shape[0]):
-            p = (centres - c2w[i, :3, 3]) @ c2w[i, :3, :3]  # camera frame: x right, y up, looking down -z
-            depth = -p[:, 2]
-            inv = 1.0 / torch.clamp(depth, min=1e-6)
-            fx, fy, cx, cy = intrinsics[i].unbind()
-            u = fx * p[:, 0] * inv + cx
-            v = -fy * p[:, 1] * inv + cy
-            mu, mv = fx * radius * inv, fy * radius * inv
+            depth, u, v, inv = project(centres, c2w[i], intrinsics[i])
+            mu, mv = intrinsics[i, 0] * radius * inv, intrinsics[i, 1] * radius * inv
             seen |= (depth > near - radius) & (u > -mu) & (u < width + mu) & (v > -mv) & (v < height + mv)
         seen = seen.reshape(self.resolution)
         self.density = torch.where(seen, self.density, torch.full_like(self.density, UNSEEN))

@@ -54,6 +54,13 @@ def visibility_march(density: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor,
     return vis, depth
 
 
+def vertex_points(aabb: torch.Tensor, res) -> torch.Tensor:
+    """The vertex lattice [X, Y, Z, 3] over aabb that the kernels use: vertex i of axis a sits at
+    lo + i / (res - 1) * (hi - lo)."""
+    axes = [torch.linspace(float(aabb[0, k]), float(aabb[1, k]), res[k], device=aabb.device) for k in range(3)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)
+
+
 @torch.no_grad()
 def density_grid(field, resolution=None, chunk: int = 1 << 18) -> torch.Tensor:
     """Sample field.density on a vertex grid over field.aabb: [X, Y, Z] (stop-gradient, float32).
@@ -68,8 +75,7 @@ def density_grid(field, resolution=None, chunk: int = 1 << 18) -> torch.Tensor:
         res = (resolution,) * 3
     else:
         res = tuple(int(r) for r in resolution)
-    axes = [torch.linspace(float(aabb[0, k]), float(aabb[1, k]), res[k], device=aabb.device) for k in range(3)]
-    pts = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    pts = vertex_points(aabb, res).reshape(-1, 3)
     out = torch.cat([field.density(pts[s:s + chunk]).float() for s in range(0, pts.shape[0], chunk)])
     return out.reshape(res)
 

@@ -24,6 +24,7 @@ import torch
 
 from .errors import GridNerfError
 from .render import render_rays
+from .types import Surface
 
 
 # ----------------------------------------------------------------------------------------- lights
@@ -185,16 +186,6 @@ def parse_light(spec: str, intensity=1.0, env_samples: int = 64) -> Light:
 
 # ----------------------------------------------------------------------------------------- geometry
 
-@dataclass
-class Surface:
-    """Per camera ray: albedo (premultiplied by opacity) [R, 3], opacity [R], point [R, 3], normal [R, 3]."""
-
-    albedo: torch.Tensor
-    opacity: torch.Tensor
-    point: torch.Tensor
-    normal: torch.Tensor
-
-
 def density_normals(density_fn, x: torch.Tensor, h: float, fallback: torch.Tensor | None = None,
                     chunk: int = 1 << 16) -> torch.Tensor:
     """n = -grad sigma / |grad sigma| by central differences of step h; fallback [N, 3] where the
@@ -300,11 +291,19 @@ def cosine_directions(normal: torch.Tensor, k: int, generator=None) -> torch.Ten
 
 @torch.no_grad()
 def shade(surface: Surface, light: Light, visibility, bias: float, ambient: float = 0.0, background=None,
-          indirect_samples: int = 0, field=None, density_fn=None, normal_h: float = 0.0, generator=None):
-    """The image model of this module's docstring -> rgb [R, 3]."""
+          indirect_samples: int = 0, field=None, density_fn=None, normal_h: float = 0.0, generator=None,
+          min_opacity: float = 0.0):
+    """The image model of this module's docstring -> rgb [R, 3]. With min_opacity > 0, rays below it (their
+    albedo is ~0) get the ambient term only and skip the shadow march (a host sync: evaluation only)."""
     x, n = surface.point, surface.normal
     light = light.to(x.device)
-    e = direct_light(light, x, n, visibility, bias) + ambient
+    if min_opacity > 0:
+        live = surface.opacity >= min_opacity
+        e = torch.full_like(surface.albedo, ambient)
+        if bool(live.any()):
+            e[live] = e[live] + direct_light(light, x[live], n[live], visibility, bias)
+    else:
+        e = direct_light(light, x, n, visibility, bias) + ambient
     rgb = surface.albedo * e
     if indirect_samples > 0 and field is not None:
         rgb = rgb + surface.albedo * indirect_light(light, x, n, visibility, bias, field, density_fn,

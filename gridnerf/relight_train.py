@@ -38,14 +38,17 @@ import torch
 from torch import nn
 
 from . import ops
-from .data.rays import camera_rays, pixel_rays, unit_directions
-from .field import VoxelField, default_step, grid_tv
+from .data.rays import camera_rays, pixel_rays, project, unit_directions
+from .field import VoxelField, _as_res, default_step, grid_tv
 from .metrics import psnr, ssim
 from .occupancy import OccupancyGrid, SampleBudget
 from .ops import composite
+from .ops_visibility import vertex_points
 from .render import packed_samples
-from .relight import Surface, camera_surface, density_normals, direct_light, head_visibility, march_visibility
-from .visibility import Distiller, MarchGrid, VisibilityHead, points_in_occupied, sample_directions
+from .relight import (Surface, camera_surface, density_normals, direct_light, head_visibility, march_visibility,
+                      shade)
+from .visibility import (Distiller, MarchGrid, VisibilityHead, evaluate_head, points_from_weights, points_in_occupied,
+                         sample_directions)
 
 
 @dataclass
@@ -102,10 +105,6 @@ class RelightTrainConfig:
     log_every: int = 0               # 0 = silent
 
 
-def _as_res(resolution) -> tuple[int, int, int]:
-    return (int(resolution),) * 3 if isinstance(resolution, int) else tuple(int(r) for r in resolution)
-
-
 class DensityRelightField(nn.Module):
     """A VoxelField with sh_degree 0 (density + albedo) and an auxiliary radiance branch: one
     view-independent colour per training light, decoded from the same geometry features.
@@ -155,9 +154,6 @@ class DensityRelightField(nn.Module):
         rest = [p for name, p in self.named_parameters() if name != "field.grid"]
         return [{"params": [self.field.grid], "lr": cfg.lr_grid}, {"params": rest, "lr": cfg.lr_mlp}]
 
-    def upsample(self, resolution) -> None:
-        self.field.upsample(resolution)
-
     def regularizer(self, cfg, generator) -> torch.Tensor | None:
         return cfg.tv_weight * grid_tv(self.field.grid, cfg.tv_voxels, generator) if cfg.tv_weight > 0 else None
 
@@ -190,10 +186,9 @@ class SdfRelightField(nn.Module):
         super().__init__()
         self.register_buffer("aabb", aabb.detach().clone().float())
         res = _as_res(resolution)
-        axes = [torch.linspace(float(self.aabb[0, k]), float(self.aabb[1, k]), res[k]) for k in range(3)]
-        pts = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)
-        self.sdf = nn.Parameter(_init_sdf(pts, init_shape, init_size)[..., None].to(self.aabb.device))
+        self.sdf = nn.Parameter(_init_sdf(vertex_points(self.aabb, res), init_shape, init_size)[..., None])
         self.grid = nn.Parameter(torch.empty(*res, feat_dim, device=self.aabb.device).uniform_(-init_scale, init_scale))
+        self._set_res()
         self.register_buffer("beta", torch.tensor(float(beta), device=self.aabb.device))
         self.n_lights = n_lights
         self.color_net = nn.Sequential(nn.Linear(feat_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3))
@@ -204,12 +199,17 @@ class SdfRelightField(nn.Module):
     def resolution(self) -> tuple[int, int, int]:
         return tuple(self.sdf.shape[:3])
 
+    def _set_res(self) -> None:
+        # the grid shape as a device buffer (as VoxelField._voxel_scale): torch.tensor(shape, device=cuda)
+        # per query is a pageable host-to-device copy, which waits for the stream in every training step
+        self.register_buffer("_res", torch.tensor(self.resolution, device=self.sdf.device), persistent=False)
+
     def voxel_size(self) -> torch.Tensor:
-        return (self.aabb[1] - self.aabb[0]) / (torch.tensor(self.resolution, device=self.aabb.device) - 1)
+        return (self.aabb[1] - self.aabb[0]) / (self._res - 1)
 
     def _voxel(self, x: torch.Tensor) -> torch.Tensor:
         lo, hi = self.aabb[0], self.aabb[1]
-        scale = torch.tensor(self.resolution, dtype=x.dtype, device=x.device) - 1
+        scale = (self._res - 1).to(x.dtype)
         return ((x - lo) / (hi - lo) * scale).contiguous()
 
     def signed_distance(self, x: torch.Tensor) -> torch.Tensor:
@@ -249,11 +249,12 @@ class SdfRelightField(nn.Module):
             new = torch.nn.functional.interpolate(g.permute(3, 0, 1, 2)[None], size=res, mode="trilinear",
                                                   align_corners=True)[0].permute(1, 2, 3, 0)
             setattr(self, name, nn.Parameter(new.contiguous()))
+        self._set_res()
 
     def eikonal(self, n: int, generator) -> torch.Tensor:
         """Mean (|grad s| - 1)^2 by forward differences at n random vertices (sync-free)."""
         s = self.sdf[..., 0]
-        res = torch.tensor(s.shape, device=s.device)
+        res = self._res
         i, j, k = (torch.rand(n, 3, device=s.device, generator=generator) * (res - 1)).long().unbind(-1)
         c = s[i, j, k]
         vox = self.voxel_size()
@@ -265,7 +266,7 @@ class SdfRelightField(nn.Module):
         """Mean (voxel * Laplacian s)^2 at n random interior vertices: a curvature penalty that keeps the
         normals of a noisy carve smooth (sync-free)."""
         s = self.sdf[..., 0]
-        res = torch.tensor(s.shape, device=s.device)
+        res = self._res
         i, j, k = (1 + torch.rand(n, 3, device=s.device, generator=generator) * (res - 2)).long().clamp(
             max=res - 2).unbind(-1)
         c = s[i, j, k]
@@ -306,12 +307,7 @@ def render_batch(model, rays_o, rays_d, light_index, aabb, step: float, estimato
 
 def _in_view(pts: torch.Tensor, c2w: torch.Tensor, intrinsics: torch.Tensor, width: int, height: int):
     """[N] bool: points [N, 3] in front of an OpenGL camera c2w [4, 4] and inside its image."""
-    p = (pts - c2w[:3, 3]) @ c2w[:3, :3]  # camera frame, looking down -z
-    depth = -p[:, 2]
-    inv = 1.0 / depth.clamp(min=1e-6)
-    fx, fy, cx, cy = intrinsics.unbind()
-    u = fx * p[:, 0] * inv + cx
-    v = -fy * p[:, 1] * inv + cy
+    depth, u, v, _ = project(pts, c2w, intrinsics)
     return (depth > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
 
 
@@ -442,9 +438,7 @@ class RelightTrainer:
         sdf_model = SdfRelightField(self.aabb, len(self.lights), cfg.sdf_resolution or cfg.resolution, cfg.feat_dim,
                                     cfg.hidden, beta=cfg.beta_init).to(self.device)
         res = sdf_model.resolution
-        axes = [torch.linspace(float(self.aabb[0, k]), float(self.aabb[1, k]), res[k], device=self.device)
-                for k in range(3)]
-        verts = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        verts = vertex_points(self.aabb, res).reshape(-1, 3)
         cams = self.scene.train
         solid = visibility_hull(dens, verts, self.c2w, self.intrinsics, cams.width, cams.height,
                                 cfg.hull_threshold).reshape(res)
@@ -472,7 +466,7 @@ class RelightTrainer:
 
     def sample_batch(self, n_per_light: int):
         """n_per_light random pixels of the training views under each light A: origins, dirs [L*n, 3],
-        targets [L*n, 3], grouped by light in the order of `self.lights`."""
+        targets [L*n, 3] and light indices [L*n] (long), grouped by light in the order of `self.lights`."""
         n_light, n_img, h, w = self.images.shape[:4]
         flat = torch.randint(0, n_img * h * w, (n_light, n_per_light), device=self.device, generator=self.generator)
         img, pix = flat // (h * w), flat % (h * w)
@@ -481,7 +475,7 @@ class RelightTrainer:
         target = self.images[light, img, row, col].reshape(-1, 3)
         img, row, col = img.reshape(-1), row.reshape(-1), col.reshape(-1)
         o, d = pixel_rays(self.c2w[img], self.intrinsics[img], col.float() + 0.5, row.float() + 0.5)
-        return o, d, target
+        return o, d, target, light.reshape(-1)
 
     def shade_groups(self, albedo, opacity, x, normal, n_per_light: int, visibility):
         """Image model for a batch grouped by light (n_per_light rays each) -> rgb [L*n, 3]."""
@@ -509,8 +503,7 @@ class RelightTrainer:
         if shading and (self.grid is None or self.global_step % cfg.shadow_every == 0):
             self.grid = self.march_grid()
         n_per = max(1, n_rays // len(self.lights))
-        o, d, target = self.sample_batch(n_per)
-        light_index = torch.arange(len(self.lights), device=self.device).repeat_interleave(n_per)
+        o, d, target, light_index = self.sample_batch(n_per)
         albedo, alpha, depth, radiance, r_alpha = render_batch(self.model, o, d, light_index, self.aabb,
                                                                self.train_step, self.estimator, cfg.shade_density_grad)
         if self.budget is not None:
@@ -562,6 +555,11 @@ class RelightTrainer:
 
 # ----------------------------------------------------------------------------------------- distillation
 
+def into_hemisphere(w: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+    """Directions w [N, 3] flipped into the hemisphere of normal [N, 3] (w . n >= 0)."""
+    return w * torch.where((w * normal).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+
+
 class ShadingDistiller(Distiller):
     """A Distiller whose near-surface points are the shading origins x + bias n of camera rays (where
     relighting queries the head), jittered isotropically, with directions flipped into the hemisphere
@@ -573,18 +571,16 @@ class ShadingDistiller(Distiller):
     def __init__(self, head, grid, origins, normals, weights, jitter: float, **kwargs):
         super().__init__(head, grid=grid, refresh_every=0, jitter=jitter, **kwargs)
         self.origins, self.normals = origins.detach().float(), normals.detach().float()
-        self.weights = weights.detach().float().clamp(min=0.0) + 1e-12
+        self.weights = weights.detach().float()
 
     def sample(self, rays=None):
         n_uni = int(round(self.batch * self.uniform_fraction))
         dev = self.origins.device
         x_uni = points_in_occupied(self.grid.occupancy, self.grid.aabb, n_uni, self.generator)
         w_uni = sample_directions(n_uni, dev, self.generator)
-        idx = torch.multinomial(self.weights, self.batch - n_uni, replacement=True, generator=self.generator)
-        x_s = self.origins[idx] + self.jitter * torch.randn(idx.shape[0], 3, device=dev, generator=self.generator)
-        w_s = sample_directions(idx.shape[0], dev, self.generator)
-        side = torch.sign((w_s * self.normals[idx]).sum(-1, keepdim=True))
-        w_s = w_s * torch.where(side == 0, torch.ones_like(side), side)
+        x_s, idx = points_from_weights(self.origins, self.weights, self.batch - n_uni, self.jitter, self.generator,
+                                       return_index=True)
+        w_s = into_hemisphere(sample_directions(idx.shape[0], dev, self.generator), self.normals[idx])
         x = torch.cat([x_uni, x_s])
         x = torch.minimum(torch.maximum(x, self.grid.aabb[0]), self.grid.aabb[1])
         return x, torch.cat([w_uni, w_s])
@@ -656,8 +652,7 @@ def evaluate_relit(trainer: RelightTrainer, visibilities: dict, surfaces: dict |
                 light = light.to(trainer.device)
                 ps, row = [], []
                 for k, surf in enumerate(surfaces[split]):
-                    e = trainer.ambient + direct_light(light, surf.point, surf.normal, vis, trainer.bias)
-                    rgb = surf.albedo * e + (1.0 - surf.opacity)[:, None] * trainer.background
+                    rgb = shade(surf, light, vis, trainer.bias, trainer.ambient, trainer.background)
                     img = rgb.reshape(cams.height, cams.width, 3).clamp(0.0, 1.0)
                     ps.append(float(psnr(img, gt[li, k])))
                     s_all.append(float(ssim(img, gt[li, k])))
@@ -717,15 +712,12 @@ def train_relightable(scene, cfg: RelightTrainConfig | None = None, device="cpu"
     keep = torch.cat([v.opacity for v in s]) > 0.5
     x, n = x[keep], n[keep]
     w = sample_directions(x.shape[0], x.device, torch.Generator(device=x.device).manual_seed(cfg.seed + 2))
-    w = w * torch.where((w * n).sum(-1, keepdim=True) < 0, -1.0, 1.0)
-    v_t, _ = grid.march(x, w)
-    with torch.no_grad():
-        v_h, _ = head(x, w)
+    head_stats = evaluate_head(head, grid, x, into_hemisphere(w, n))
     result = {
         "metrics": {k: v for k, v in metrics.items() if k != "images"},
         "albedo_psnr": {"train": albedo_psnr(trainer, surfaces["train"], "train"),
                         "test": albedo_psnr(trainer, surfaces["test"], "test")},
-        "head_mean_abs_v": float((v_h - v_t).abs().mean()),
+        "head_mean_abs_v": head_stats["mean_abs_v"],
         "train_seconds": trainer.train_seconds,
         "hull_seconds": trainer.hull_seconds,
         "distill_seconds": distill_seconds,

@@ -1,4 +1,4 @@
-"""Result types shared by the accelerated and the reference renderers."""
+"""Result types shared by the accelerated and the reference renderers (and relighting's Surface)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -20,3 +20,13 @@ class RenderOutput:
     def cat(parts: list["RenderOutput"]) -> "RenderOutput":
         return RenderOutput(*(torch.cat([getattr(p, k) for p in parts]) for k in
                               ("rgb", "opacity", "depth", "samples_per_ray")))
+
+
+@dataclass
+class Surface:
+    """Per camera ray: albedo (premultiplied by opacity) [R, 3], opacity [R], point [R, 3], normal [R, 3]."""
+
+    albedo: torch.Tensor
+    opacity: torch.Tensor
+    point: torch.Tensor
+    normal: torch.Tensor

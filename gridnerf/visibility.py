@@ -148,15 +148,15 @@ def _safe_probs(p: torch.Tensor) -> torch.Tensor:
 
 
 def points_from_weights(positions: torch.Tensor, weights: torch.Tensor, n: int, jitter: float = 0.0,
-                        generator: torch.Generator | None = None) -> torch.Tensor:
+                        generator: torch.Generator | None = None, return_index: bool = False):
     """n points drawn from packed camera-ray samples [S, 3] with probability ~ their weights [S]
-    (no host sync), plus a Gaussian jitter of std `jitter`."""
+    (no host sync), plus a Gaussian jitter of std `jitter`; with return_index also the drawn rows [n]."""
     probs = _safe_probs(weights) + 1e-12
     idx = torch.multinomial(probs, n, replacement=True, generator=generator)
     p = positions.detach()[idx]
     if jitter > 0:
         p = p + jitter * torch.randn(p.shape, device=p.device, generator=generator, dtype=p.dtype)
-    return p
+    return (p, idx) if return_index else p
 
 
 def points_from_rays(rays_o: torch.Tensor, rays_d: torch.Tensor, depth: torch.Tensor, opacity: torch.Tensor,

@@ -119,10 +119,11 @@ def look_at(positions: torch.Tensor) -> torch.Tensor:
     return c2w
 
 
-def fibonacci_sphere(n: int, radius: float, phase: float = 0.0) -> torch.Tensor:
-    """n points [n, 3] (float64) spread evenly over a sphere by the golden spiral, rotated by phase."""
+def fibonacci_sphere(n: int, radius: float, phase: float = 0.0, z_min: float = -1.0) -> torch.Tensor:
+    """n points [n, 3] (float64) spread evenly over a sphere by the golden spiral, rotated by phase;
+    z_min > -1 restricts them to the cap z / radius in [z_min, 1] (equal-area steps in z)."""
     i = torch.arange(n, dtype=torch.float64)
-    z = 1.0 - (2.0 * i + 1.0) / n
+    z = 1.0 - (1.0 - z_min) * (i + 0.5) / n
     phi = i * _GOLDEN + phase
     r = torch.sqrt(1.0 - z * z)
     return radius * torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], -1)

@@ -28,6 +28,17 @@ def camera_rays(c2w: torch.Tensor, intrinsics: torch.Tensor, width: int, height:
     return pixel_rays(c2w[None].expand(n, 4, 4), intrinsics[None].expand(n, 4), u.reshape(-1), v.reshape(-1))
 
 
+def project(points: torch.Tensor, c2w: torch.Tensor, intrinsics: torch.Tensor):
+    """Points [N, 3] into one OpenGL camera (c2w [4, 4], intrinsics [4] fx, fy, cx, cy): depth [N] along
+    the view axis (-z), pixel coordinates u, v [N] (column, row; pixel centres at +0.5), and 1 / depth [N]
+    (depth clamped to 1e-6)."""
+    p = (points - c2w[:3, 3]) @ c2w[:3, :3]  # camera frame: x right, y up, looking down -z
+    depth = -p[:, 2]
+    inv = 1.0 / torch.clamp(depth, min=1e-6)
+    fx, fy, cx, cy = intrinsics.unbind()
+    return depth, fx * p[:, 0] * inv + cx, -fy * p[:, 1] * inv + cy, inv
+
+
 def ray_aabb_intersect(origins: torch.Tensor, dirs: torch.Tensor, aabb: torch.Tensor):
     """Slab test. origins, dirs [R, 3]; aabb [2, 3] -> near, far [R] with near >= 0.
 

@@ -26,8 +26,9 @@ from dataclasses import dataclass, field
 import torch
 
 from ..errors import DataError
+from ..types import Surface
 from .blender import background_colour
-from .procedural import _GOLDEN, AnalyticScene, _Primitive, look_at
+from .procedural import _GOLDEN, AnalyticScene, _Primitive, fibonacci_sphere, look_at
 from .rays import camera_rays
 from .types import Cameras
 
@@ -38,7 +39,7 @@ class AlbedoScene(AnalyticScene):
     """An AnalyticScene whose colour is a view-independent albedo: the density-weighted mean of the
     primitives' colours, the first primitive (the ground slab) optionally chequered.
 
-    query(x [N, 3], d [N, 3]) -> (sigma [N], albedo [N, 3] in [0, 1]); albedo(x) -> [N, 3].
+    query(x [N, 3], d [N, 3]) -> (sigma [N], albedo [N, 3] in [0, 1]).
     checker: relative albedo swing of the slab's chequer (0 = plain); checker_size: side of a square.
     """
 
@@ -57,9 +58,6 @@ class AlbedoScene(AnalyticScene):
             slab = colours[:, 0] * (1.0 - 0.5 * self.checker + 0.5 * self.checker * pattern)[:, None]
             colours = torch.cat([slab[:, None], colours[:, 1:]], 1)
         return (parts[:, :, None] * colours).sum(1) / (parts.sum(-1)[:, None] + 1e-6)
-
-    def albedo(self, x: torch.Tensor) -> torch.Tensor:
-        return self._albedo_from_parts(x, self._parts(x))
 
     def query(self, x: torch.Tensor, d: torch.Tensor):
         parts = self._parts(x)
@@ -101,16 +99,6 @@ def default_lights(name: str = "tabletop"):  # noqa: ARG001  (one set for every 
     return lights_a, lights_b
 
 
-def hemisphere_spiral(n: int, radius: float, phase: float = 0.0, z_min: float = 0.25) -> torch.Tensor:
-    """n camera positions [n, 3] (float64) on the golden spiral of the cap z / radius in [z_min, 1]
-    (equal-area steps in z), rotated by phase: the procedural layout for scenes seen from above."""
-    i = torch.arange(n, dtype=torch.float64)
-    z = 1.0 - (1.0 - z_min) * (i + 0.5) / n
-    phi = i * _GOLDEN + phase
-    r = torch.sqrt(1.0 - z * z)
-    return radius * torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], -1)
-
-
 # ----------------------------------------------------------------------------------------- ground truth
 
 def analytic_normals(density_fn, x: torch.Tensor, fallback: torch.Tensor, chunk: int = 1 << 15) -> torch.Tensor:
@@ -127,15 +115,7 @@ def analytic_normals(density_fn, x: torch.Tensor, fallback: torch.Tensor, chunk:
     return torch.where(norm > 1e-6, g / norm.clamp(min=1e-12), fallback)
 
 
-@dataclass
-class GroundTruthSurface:
-    """Per camera ray of the analytic scene: albedo A [R, 3] (premultiplied), opacity [R], point [R, 3],
-    normal [R, 3]."""
-
-    albedo: torch.Tensor
-    opacity: torch.Tensor
-    point: torch.Tensor
-    normal: torch.Tensor
+GroundTruthSurface = Surface  # per camera ray of the analytic scene (gridnerf.types)
 
 
 @torch.no_grad()
@@ -166,17 +146,9 @@ def shade_true(surface: GroundTruthSurface, light, visibility, bias: float, ambi
                background: torch.Tensor | None, min_opacity: float = 1e-4) -> torch.Tensor:
     """The image model with ground-truth terms -> rgb [R, 3]; rays with opacity < min_opacity (their albedo
     is ~0) skip the shadow march."""
-    from ..relight import direct_light
+    from ..relight import shade
 
-    light = light.to(surface.point.device)
-    e = torch.full_like(surface.albedo, ambient)
-    live = surface.opacity >= min_opacity
-    if bool(live.any()):
-        e[live] = e[live] + direct_light(light, surface.point[live], surface.normal[live], visibility, bias)
-    rgb = surface.albedo * e
-    if background is not None:
-        rgb = rgb + (1.0 - surface.opacity)[:, None] * background.to(rgb)
-    return rgb
+    return shade(surface, light, visibility, bias, ambient, background, min_opacity=min_opacity)
 
 
 # ----------------------------------------------------------------------------------------- scenes
@@ -255,8 +227,8 @@ def make_relightable_scene(name: str = "tabletop", resolution: int = 64, n_train
     step = step if step is not None else 2.0 * math.sqrt(3.0) / 256.0
     visibility = true_visibility(scene_field, aabb, step)
 
-    cams = {"train": _cameras(hemisphere_spiral(n_train, radius, phase, z_min), resolution, focal, device),
-            "test": _cameras(hemisphere_spiral(n_test, radius, phase + 0.5 * _GOLDEN, z_min), resolution, focal,
+    cams = {"train": _cameras(fibonacci_sphere(n_train, radius, phase, z_min), resolution, focal, device),
+            "test": _cameras(fibonacci_sphere(n_test, radius, phase + 0.5 * _GOLDEN, z_min), resolution, focal,
                              device)}
     scene = RelightableScene(name, scene_field, aabb, bg, cams["train"], cams["test"], lights_a, lights_b,
                              ambient=ambient, bias=bias, step=step)
