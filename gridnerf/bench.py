@@ -92,7 +92,8 @@ def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress
         steps_per_s = trainer.global_step / max(trainer.train_seconds, 1e-9)
         points.append({"budget": budget, "seconds": trainer.train_seconds, "steps": trainer.global_step,
                        "psnr": result.psnr, "steps_per_second": steps_per_s,
-                       "samples_per_ray_eval": result.samples_per_ray})
+                       "samples_per_ray_eval": result.samples_per_ray,
+                       "step_graph": trainer.step_graph.summary() if trainer.step_graph else None})
         if progress:
             progress(points[-1])
     return {"points": points, "compile_seconds": compile_seconds, "trainer": trainer}

@@ -300,6 +300,8 @@ def cmd_train(args) -> int:
               f"{run.checkpoint_path} (continue with: {PROG} train --out {run.path} --resume)", file=sys.stderr)
         return EXIT_INTERRUPTED
     run.log(f"trained to step {trainer.global_step} in {trainer.train_seconds:.2f} s; checkpoint written")
+    graph = trainer.step_graph.summary() if trainer.step_graph is not None else None
+    run.log(f"cuda graph: {graph}" if graph else f"cuda graph: none ({trainer.step_graph_reason})")
     m = _evaluate(trainer, run, "test")
     run.log(f"eval test psnr {m['psnr']:.3f} ssim {m['ssim']:.4f} samples/ray {m['samples_per_ray']:.1f} "
             f"({m['eval_seconds']:.1f} s)")

@@ -16,6 +16,7 @@ from .field import VoxelField, default_step, grid_tv
 from .metrics import psnr, ssim
 from .occupancy import OccupancyGrid, SampleBudget
 from .render import render_rays
+from .step_graph import StepGraph, unsupported_reason
 from .visibility import JointDistillation
 
 
@@ -83,7 +84,11 @@ class Trainer:
         self.train_seconds = 0.0
         self.non_finite_steps = torch.zeros((), device=self.device)
         self.first_non_finite_step = torch.full((), -1.0, device=self.device)
+        self._step_index = torch.zeros((), device=self.device)  # global_step on the device (graph-safe)
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.train.seed)
+        # CUDA-graph replay of the step (gridnerf/step_graph.py); None where it cannot run, and why
+        self.step_graph_reason = unsupported_reason(self)
+        self.step_graph = StepGraph(self) if self.step_graph_reason is None else None
         self._build_optimizer()
         self.visibility = JointDistillation.from_trainer(self)  # [visibility] enabled: the head, else None
 
@@ -106,7 +111,7 @@ class Trainer:
         self.optimizer = torch.optim.Adam([
             {"params": [self.field.grid], "lr": tc.lr_grid, "name": "grid"},
             {"params": mlp, "lr": tc.lr_mlp, "name": "mlp"},
-        ], betas=(0.9, 0.99), eps=1e-15, fused=True)
+        ], betas=(0.9, 0.99), eps=1e-15, fused=True, capturable=self.step_graph is not None)
         if state is not None:
             self.optimizer.load_state_dict(state)
         self._apply_lr()
@@ -117,7 +122,17 @@ class Trainer:
         scale = tc.lr_decay ** frac
         for group in self.optimizer.param_groups:
             base = tc.lr_grid if group["name"] == "grid" else tc.lr_mlp
-            group["lr"] = base * scale
+            if self.step_graph is None:  # (a checkpoint of a graph run may bring capturable and a tensor)
+                group["lr"], group["capturable"] = base * scale, False
+                continue
+            # a replayed graph reads the learning rate from device memory: update it in place (a fill
+            # launch, no host-to-device copy); a loaded state dict may bring a float or another device
+            group["capturable"] = True
+            lr = group["lr"]
+            if torch.is_tensor(lr) and lr.device == self.device and lr.dtype == torch.float32:
+                lr.fill_(base * scale)
+            else:
+                group["lr"] = torch.full((), base * scale, device=self.device)
 
     def _maybe_upsample(self):
         for s, res in self.resolution_schedule[1:]:
@@ -159,15 +174,31 @@ class Trainer:
     def _step(self) -> torch.Tensor:
         self._maybe_upsample()
         self.field.train()
-        n_rays = self.cfg.train.batch_rays
+        n_rays, capacity = self.cfg.train.batch_rays, None
         if self.estimator is not None:
             if self.estimator.update(self.global_step, self.field.density):  # every update_every steps
                 self.after_occupancy_update()
-            n_rays, self.estimator.capacity = self.budget.plan()  # from an earlier step's demand: no sync
-        o, d, target = self.sample_batch(n_rays)
-        out = render_rays(self.field, o, d, self.aabb, self.train_step_size, self.background, self.estimator)
+            n_rays, capacity = self.budget.plan()  # from an earlier step's demand: no sync
+        self._step_index.fill_(self.global_step)
+        if self.step_graph is not None:
+            o, d, out, loss = self.step_graph.step(n_rays, capacity)
+        else:
+            if self.estimator is not None:
+                self.estimator.capacity = capacity
+            o, d, out, loss = self._device_step(n_rays)
         if self.budget is not None:
             self.budget.record(self.estimator.demand, n_rays)
+        if self.visibility is not None:  # joint distillation: stop-gradient, its own optimiser and RNG
+            self.visibility.after_step(self, o, d, out)
+        self.global_step += 1
+        self._apply_lr()
+        return loss
+
+    def _device_step(self, n_rays: int):
+        """The device work of one step, which a CUDA graph can replay: a batch of n_rays rays, render, loss,
+        backward, the guarded optimiser step. -> (rays_o, rays_d [n, 3], RenderOutput, loss (detached))."""
+        o, d, target = self.sample_batch(n_rays)
+        out = render_rays(self.field, o, d, self.aabb, self.train_step_size, self.background, self.estimator)
         loss = torch.mean((out.rgb - target) ** 2)
         if self.cfg.train.tv_weight > 0:
             loss = loss + self.cfg.train.tv_weight * grid_tv(self.field.grid, 4 * n_rays, self.generator)
@@ -176,11 +207,7 @@ class Trainer:
         self.reduce_gradients()
         self._guard_non_finite(loss)
         self.optimizer.step()
-        if self.visibility is not None:  # joint distillation: stop-gradient, its own optimiser and RNG
-            self.visibility.after_step(self, o, d, out)
-        self.global_step += 1
-        self._apply_lr()
-        return loss.detach()
+        return o, d, out, loss.detach()
 
     def _guard_non_finite(self, loss: torch.Tensor) -> None:
         """Skip the update on device when the loss or any gradient is not finite (fused Adam reads
@@ -190,9 +217,9 @@ class Trainer:
         torch._amp_foreach_non_finite_check_and_unscale_(grads, found, torch.ones((), device=loss.device))
         self.optimizer.found_inf = found
         self.non_finite_steps += found
-        self.first_non_finite_step = torch.where((found > 0) & (self.first_non_finite_step < 0),
-                                                 torch.full_like(self.first_non_finite_step, self.global_step),
-                                                 self.first_non_finite_step)
+        # in place, from the device step index: a replayed graph must update these very tensors
+        self.first_non_finite_step.copy_(torch.where((found > 0) & (self.first_non_finite_step < 0),
+                                                     self._step_index, self.first_non_finite_step))
 
     def check_health(self, max_non_finite: int = 100):
         """Read the non-finite counters (a host sync: call it at log intervals, not every step).

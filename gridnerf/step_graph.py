@@ -1,0 +1,134 @@
+"""The training step's device work captured as one CUDA graph and replayed (Trainer, train.cuda_graph).
+
+On an H100 the step is launch-bound: ~140 launches cost 10 ms of host time for 4 ms of GPU work. A graph
+replay launches them all at once. A graph freezes shapes and addresses, so:
+- the ray count and the sample buffer are fixed at capture (the budget's plan, with headroom); when the
+  plan needs fewer rays or more samples the graph is dropped, the eager step adapts and a later step
+  captures again;
+- the grid and the optimiser are read by address: upsampling replaces them, so the graph is dropped;
+- the occupancy bitfield is replaced by every update: it is copied into the captured buffer before a
+  replay (a tightened box changes its shape and drops the graph);
+- learning rates live in device tensors (updated in place), and so does the step index the non-finite
+  guard records;
+- the trainer's generator is registered with the graph, so each replay draws fresh rays.
+The eager step stays the reference: tests/test_step_graph.py compares the two on CUDA.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+GRAPH_HEADROOM = 1.25   # sample buffer of a captured step, over the capacity the budget planned
+MAX_CAPTURES = 16       # past this many captures in one run, stay eager (the plan keeps moving)
+EAGER_BEFORE_CAPTURE = 2  # eager steps after a change: the optimiser's state must exist before capture
+
+
+def unsupported_reason(trainer) -> str | None:
+    """Why `trainer` cannot replay its step as a graph (None: it can)."""
+    from .train import Trainer
+
+    if not trainer.cfg.train.cuda_graph:
+        return "train.cuda_graph is off"
+    if trainer.device.type != "cuda":
+        return "not on CUDA"
+    if trainer.estimator is None:
+        return "uniform marching sizes its sample buffer on the host"
+    if type(trainer).reduce_gradients is not Trainer.reduce_gradients:
+        return "data-parallel gradient reduction"
+    if not hasattr(torch.cuda.CUDAGraph, "register_generator_state"):
+        return "this torch cannot register a generator with a graph"
+    return None
+
+
+class StepGraph:
+    """step(n_rays, capacity) -> (rays_o, rays_d, RenderOutput, loss) of one training step, replayed from
+    a CUDA graph when the captured one still fits, else run eagerly (capturing when it may)."""
+
+    def __init__(self, trainer):
+        self.trainer = trainer
+        self.graph = None
+        self.static = None
+        self.rays = self.capacity = 0
+        self.captures = 0
+        self.replays = 0
+        self.eager_steps = 0
+        self.failure: str | None = None
+        self._refs: tuple = ()
+        self._bitfield = None
+
+    def _current_refs(self) -> tuple:
+        t = self.trainer
+        return (t.field.grid, t.optimizer, t.estimator.levels, t.estimator.aabb)
+
+    def _fits(self, n_rays: int, capacity: int) -> bool:
+        refs = self._current_refs()
+        return (n_rays == self.rays and capacity <= self.capacity and len(refs) == len(self._refs)
+                and all(a is b for a, b in zip(refs, self._refs))
+                and self.trainer.estimator.bitfield.shape == self._bitfield.shape)
+
+    def drop(self) -> None:
+        self.graph = self.static = self._bitfield = None
+        self._refs = ()
+        self.eager_steps = 0
+
+    def _may_capture(self, n_rays: int) -> bool:
+        t = self.trainer
+        return (self.failure is None and self.captures < MAX_CAPTURES and n_rays == t.cfg.train.batch_rays
+                and self.eager_steps >= EAGER_BEFORE_CAPTURE and t.global_step >= t.estimator.warmup_steps)
+
+    def step(self, n_rays: int, capacity: int):
+        t = self.trainer
+        if self.graph is not None and not self._fits(n_rays, capacity):
+            self.drop()
+        if self.graph is None:
+            if self._may_capture(n_rays):
+                return self._capture(n_rays, capacity)
+            self.eager_steps += 1
+            t.estimator.capacity = capacity
+            return t._device_step(n_rays)
+        est = t.estimator
+        if est.bitfield is not self._bitfield:  # an occupancy update built a new one
+            self._bitfield.copy_(est.bitfield)
+            est.bitfield = self._bitfield
+        est.capacity = self.capacity
+        self.graph.replay()
+        self.replays += 1
+        o, d, out, loss = self.static
+        est.demand = self._demand
+        return o, d, out, loss.clone()
+
+    def _capture(self, n_rays: int, capacity: int):
+        """One eager step on a side stream (a real step, and the capture's warm-up), then record the next."""
+        t = self.trainer
+        est = t.estimator
+        granule = t.budget.granule
+        cap = int(min(t.budget.max_samples, granule * math.ceil(GRAPH_HEADROOM * capacity / granule)))
+        est.capacity = cap
+        main = torch.cuda.current_stream(t.device)
+        side = torch.cuda.Stream(t.device)
+        side.wait_stream(main)
+        with torch.cuda.stream(side):
+            result = t._device_step(n_rays)
+        main.wait_stream(side)
+        self.captures += 1
+        graph = torch.cuda.CUDAGraph()
+        try:
+            graph.register_generator_state(t.generator)
+            with torch.cuda.graph(graph):
+                static = t._device_step(n_rays)
+        except Exception as err:  # noqa: BLE001 (any capture failure: train on eagerly, say why once)
+            self.failure = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+            self.drop()
+            torch.cuda.synchronize(t.device)
+            return result
+        self.graph, self.static = graph, static
+        self.rays, self.capacity = n_rays, cap
+        self._demand = est.demand
+        self._bitfield = est.bitfield
+        self._refs = self._current_refs()
+        return result
+
+    def summary(self) -> dict:
+        return {"captures": self.captures, "replays": self.replays, "failure": self.failure,
+                "rays": self.rays, "capacity": self.capacity}
