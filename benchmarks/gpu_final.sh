@@ -3,7 +3,7 @@
 # the cuda tests, then a short joint-distilled lego run, the NeRV head benchmark on its head, a post-hoc
 # `gridnerf distill` and the benchmark again (issue 7). PARTS picks (default "bench tests nerv"), so the
 # burst can be split over two calls; each part has its own time limit, so a cut-off call still returns
-# what ran.
+# what ran. BENCH_ARGS adds arguments to the bench (e.g. "--set train.cuda_graph=false").
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
 OUT=${OUT:-/tmp/out}
@@ -14,7 +14,7 @@ rm -f /tmp/lego_400/transforms_val.json  # the carried json has no val images
 python3 -m pip install -q --no-deps --no-build-isolation --no-index --upgrade --target /tmp/site . 2>&1 | tail -2
 if [[ " $PARTS " == *" bench "* ]]; then
   BUDGETS=${BUDGETS:-10,30,60,120} EVAL_VIEWS=${EVAL_VIEWS:-10} DENSE_VIEWS=${DENSE_VIEWS:-8} \
-    timeout "${BENCH_S:-400}" bash benchmarks/gpu_bench.sh lego
+    timeout "${BENCH_S:-400}" bash benchmarks/gpu_bench.sh lego ${BENCH_ARGS:-}
 fi
 if [[ " $PARTS " == *" tests "* ]]; then
   timeout "${TEST_S:-80}" bash benchmarks/gpu_bench.sh tests

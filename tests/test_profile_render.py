@@ -1,0 +1,24 @@
+"""benchmarks/profile_render.py on a tiny CPU run: its JSON names the time per view and the traced ops."""
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+from helpers import gridnerf
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "profile_render.py"
+
+
+def test_profile_render_reports_time_and_trace(tmp_path, one_cli_thread):
+    run = tmp_path / "run"
+    assert gridnerf("train", "--config", "tiny", "--steps", "10", "--no-progress", "--device", "cpu",
+                    "--out", str(run))[0] == 0
+    spec = importlib.util.spec_from_file_location("profile_render", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "profile.json"
+    assert mod.main(["--run", str(run), "--views", "1", "--chunk", "300", "--device", "cpu", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["views"] == 1 and res["chunk"] == 300 and res["syncs"] == []
+    assert math.isfinite(res["ms_per_view"]) and res["ms_per_view"] > 0
+    assert "_Trilinear" in res["table"] and "_Composite" in res["table"]
