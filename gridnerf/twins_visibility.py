@@ -1,4 +1,5 @@
-"""PyTorch twins of kernels/visibility.py, a dense march of any density function, and closed forms.
+"""PyTorch twins of kernels/visibility.py (the target march and the visibility head's MLP inputs), a dense
+march of any density function, and closed forms.
 
 Conventions (shared with the kernel): for a point x and unit direction w the ray x + t w is marched over
 [near, far] (its part inside the box, near >= 0, far cut at t_max) at a fixed step;
@@ -7,13 +8,16 @@ normalised by the opacity 1 - V (the hit depth, given a hit, is D / (1 - V)).
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
+from . import ops
 from .data.rays import ray_aabb_intersect
 from .reference import sanitize_optical_depth, trilinear_torch
 
 __all__ = ["visibility_march_torch", "march_density_fn", "constant_chord_closed_form",
-           "sphere_chord", "box_chord"]
+           "sphere_chord", "box_chord", "head_inputs_torch", "head_forward_torch"]
 
 
 def _segments(x, w, aabb, step, t_max):
@@ -113,3 +117,50 @@ def sphere_chord(x: torch.Tensor, w: torch.Tensor, centre, radius: float):
 def box_chord(x: torch.Tensor, w: torch.Tensor, box: torch.Tensor):
     """Part [t_in, t_out] of the ray inside an axis-aligned box [2, 3] (the slab test)."""
     return ray_aabb_intersect(x, w, box.to(x))
+
+
+# ----------------------------------------------------------------------------------------- the head's inputs
+
+def fourier_encode(v: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    """[N, C] -> [N, C * (1 + 2 n_freqs)]: v, sin(2^k pi v), cos(2^k pi v)."""
+    if n_freqs <= 0:
+        return v
+    freqs = (2.0 ** torch.arange(n_freqs, device=v.device, dtype=v.dtype)) * math.pi
+    ang = (v[..., None] * freqs).flatten(-2)
+    return torch.cat([v, torch.sin(ang), torch.cos(ang)], -1)
+
+
+def box_exit(x: torch.Tensor, w: torch.Tensor, aabb: torch.Tensor) -> torch.Tensor:
+    """Distance from x along w to the exit of the box [N] (0 for rays that miss it)."""
+    return ray_aabb_intersect(x, w, aabb)[1]
+
+
+def head_probe_torch(head, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """[N, K]: log(1 + sigma(x + k h w) h) for k = 1..K from the head's probe grid (points clamped to the box)."""
+    lo, hi = head.aabb[0], head.aabb[1]
+    k = torch.arange(1, head.probe_samples + 1, device=x.device, dtype=x.dtype)
+    pts = x[:, None, :] + (head.probe_step * k)[None, :, None] * w[:, None, :]      # [N, K, 3]
+    pts = torch.minimum(torch.maximum(pts, lo), hi).reshape(-1, 3)
+    sigma = ops.trilinear(head.probe_density, ((pts - lo) / head._probe_voxel).contiguous())
+    return torch.log1p(sigma.reshape(x.shape[0], -1).clamp(min=0.0) * head.probe_step)
+
+
+def head_inputs_torch(head, x: torch.Tensor, w: torch.Tensor):
+    """Twin of `gridnerf.ops_visibility.head_inputs` for a VisibilityHead: x, w [N, 3] in the head's dtype ->
+    (MLP input [N, n_in], t_exit [N]); differentiable in head.grid (through ops.trilinear)."""
+    lo, hi = head.aabb[0], head.aabb[1]
+    unit = (x - lo) / (hi - lo)  # 0..1 across the box
+    feats = ops.trilinear(head.grid, (unit * head._scale).contiguous())
+    inputs = [feats, fourier_encode(w, head.dir_freqs), fourier_encode(2.0 * unit - 1.0, head.pos_freqs)]
+    if head.probe_samples:
+        inputs.append(head_probe_torch(head, x, w))
+    return torch.cat(inputs, -1), box_exit(x, w, head.aabb)
+
+
+def head_forward_torch(head, x: torch.Tensor, w: torch.Tensor):
+    """Twin of VisibilityHead.forward built on head_inputs_torch: x, w [N, 3] -> (V [N], D [N])."""
+    in_dtype = x.dtype
+    dt = head.grid.dtype
+    inputs, t_exit = head_inputs_torch(head, x.to(dt), w.to(dt))
+    h = head.mlp(inputs)
+    return torch.sigmoid(h[:, 0]).to(in_dtype), (t_exit * torch.sigmoid(h[:, 1])).to(in_dtype)

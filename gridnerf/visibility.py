@@ -7,29 +7,12 @@ of the scene box. Targets come from marching a stop-gradient density vertex grid
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from . import ops
-from .data.rays import ray_aabb_intersect
-from .ops_visibility import density_grid, occupancy_from_density, visibility_march
-
-
-def fourier_encode(v: torch.Tensor, n_freqs: int) -> torch.Tensor:
-    """[N, C] -> [N, C * (1 + 2 n_freqs)]: v, sin(2^k pi v), cos(2^k pi v)."""
-    if n_freqs <= 0:
-        return v
-    freqs = (2.0 ** torch.arange(n_freqs, device=v.device, dtype=v.dtype)) * math.pi
-    ang = (v[..., None] * freqs).flatten(-2)
-    return torch.cat([v, torch.sin(ang), torch.cos(ang)], -1)
-
-
-def box_exit(x: torch.Tensor, w: torch.Tensor, aabb: torch.Tensor) -> torch.Tensor:
-    """Distance from x along w to the exit of the box [N] (0 for rays that miss it)."""
-    return ray_aabb_intersect(x, w, aabb)[1]
+from .ops_visibility import density_grid, head_input_width, head_inputs, occupancy_from_density, visibility_march
 
 
 class VisibilityHead(nn.Module):
@@ -45,6 +28,8 @@ class VisibilityHead(nn.Module):
 
     The sigmoid times the box-exit distance keeps D in [0, t_exit] with a gradient everywhere (a clamp
     of a softplus would stop the gradient wherever it bites).
+    One Warp kernel (ops_visibility.head_inputs) builds the MLP input and t_exit; its column order
+    [feats | fourier(w) | fourier(2 unit - 1) | probe] is what saved heads were trained on.
     forward(x [N, 3], w [N, 3] unit) -> (V [N], D [N]).
     """
 
@@ -67,7 +52,7 @@ class VisibilityHead(nn.Module):
         self.register_buffer("probe_density", torch.zeros(2, 2, 2, 1))
         self.register_buffer("probe_step", torch.zeros(()))
         self.register_buffer("_probe_voxel", self.aabb[1] - self.aabb[0], persistent=False)  # [3]
-        n_in = feat_dim + 3 * (1 + 2 * dir_freqs) + 3 * (1 + 2 * pos_freqs) + probe_samples
+        n_in = head_input_width(feat_dim, dir_freqs, pos_freqs, probe_samples)
         mods, width = [], n_in
         for _ in range(layers):
             mods += [nn.Linear(width, hidden), nn.ReLU(inplace=True)]
@@ -108,28 +93,19 @@ class VisibilityHead(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         self._set_probe_voxel()
 
-    def probe(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """[N, K]: log(1 + sigma(x + k h w) h) for k = 1..K from the probe grid (points clamped to the box)."""
-        lo, hi = self.aabb[0], self.aabb[1]
-        k = torch.arange(1, self.probe_samples + 1, device=x.device, dtype=x.dtype)
-        pts = x[:, None, :] + (self.probe_step * k)[None, :, None] * w[:, None, :]      # [N, K, 3]
-        pts = torch.minimum(torch.maximum(pts, lo), hi).reshape(-1, 3)
-        sigma = ops.trilinear(self.probe_density, ((pts - lo) / self._probe_voxel).contiguous())
-        return torch.log1p(sigma.reshape(x.shape[0], -1).clamp(min=0.0) * self.probe_step)
+    def inputs(self, x: torch.Tensor, w: torch.Tensor):
+        """(MLP input [N, n_in], box-exit distance t_exit [N]) of points x and unit directions w [N, 3] in the
+        head's dtype, from one Warp kernel (ops_visibility.head_inputs; twin: twins_visibility.head_inputs_torch)."""
+        return head_inputs(self.grid, x, w, self.aabb, self.dir_freqs, self.pos_freqs, self.probe_samples,
+                           self.probe_density, self.probe_step, self._probe_voxel)
 
     def forward(self, x: torch.Tensor, w: torch.Tensor):
         in_dtype = x.dtype
-        x = x.float()
-        w = w.float()
-        lo, hi = self.aabb[0], self.aabb[1]
-        unit = (x - lo) / (hi - lo)  # 0..1 across the box
-        feats = ops.trilinear(self.grid, (unit * self._scale).contiguous())
-        inputs = [feats, fourier_encode(w, self.dir_freqs), fourier_encode(2.0 * unit - 1.0, self.pos_freqs)]
-        if self.probe_samples:
-            inputs.append(self.probe(x, w))
-        h = self.mlp(torch.cat(inputs, -1))
+        dt = self.grid.dtype
+        inputs, t_exit = self.inputs(x.to(dt), w.to(dt))
+        h = self.mlp(inputs)
         vis = torch.sigmoid(h[:, 0])
-        depth = box_exit(x, w, self.aabb) * torch.sigmoid(h[:, 1])
+        depth = t_exit * torch.sigmoid(h[:, 1])
         return vis.to(in_dtype), depth.to(in_dtype)
 
 

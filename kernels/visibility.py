@@ -20,13 +20,16 @@ first sample that leaves the transmittance below eps (eps = 0: never). Both rule
 by the PyTorch twin `gridnerf.twins_visibility.visibility_march_torch`.
 
 params = [lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, step, eps] in the dtype of the points.
+
+`head_inputs` (below) builds the VisibilityHead's MLP input and box-exit distance in one pass; its twin is
+`gridnerf.twins_visibility.head_inputs_torch`.
 """
 from typing import Any
 
 import warp as wp
 
 from .composite import kahan_add, one_minus_exp_neg, sanitized_tau
-from .trilinear import _cell, _corner, corner_weight
+from .trilinear import _cell, _corner, corner_index, corner_weight
 
 
 @wp.func
@@ -161,3 +164,129 @@ def visibility_march(
     out_vis[r] = wp.exp(-tau_acc)
     out_depth[r] = dep
     out_samples[r] = count
+
+
+# ----------------------------------------------------------------------------------------- head inputs
+
+@wp.func
+def _slab_span(o: Any, d: Any, lo: Any, hi: Any):
+    """(tmin, tmax) of the ray o + t d across [lo, hi] on one axis by the rules of ray_aabb_intersect: a
+    zero d keeps the slab whole when lo <= o <= hi (faces included), else empty."""
+    inf = type(d)(wp.inf)
+    if d == type(d)(0.0):
+        if o >= lo and o <= hi:
+            return -inf, inf
+        return inf, -inf
+    t0 = (lo - o) / d
+    t1 = (hi - o) / d
+    return wp.min(t0, t1), wp.max(t0, t1)
+
+
+@wp.func
+def _box_exit(box: wp.array2d(dtype=Any), x: wp.array2d(dtype=Any), w: wp.array2d(dtype=Any), i: int):
+    """t_exit of ray_aabb_intersect(x[i], w[i], box): 0 for misses, non-finite near, NaN and w = 0."""
+    zero = x.dtype(0.0)
+    near = zero
+    far = x.dtype(wp.inf)
+    bad = int(0)  # torch's min / max propagate NaN, wp.min / wp.max do not: track it
+    flat = int(0)
+    for a in range(3):
+        t0, t1 = _slab_span(x[i, a], w[i, a], box[0, a], box[1, a])
+        if wp.isnan(t0) or wp.isnan(t1):
+            bad = 1
+        if w[i, a] == zero:
+            flat += 1
+        near = wp.max(near, t0)
+        far = wp.min(far, t1)
+    if bad != 0 or flat == 3 or not (far >= near) or not wp.isfinite(near):
+        return zero
+    return far
+
+
+@wp.func
+def _log1p(v: Any):
+    """log(1 + v) without the cancellation of log(1 + v) for small v (Goldberg's rule)."""
+    one = type(v)(1.0)
+    u = one + v
+    if u == one or wp.isinf(u):
+        return v
+    return wp.log(u) * (v / (u - one))
+
+
+@wp.func
+def _fourier(out: wp.array2d(dtype=Any), i: int, col: int, v: Any, n: int):
+    """Write fourier_encode(v, n) of a 3-vector at out[i, col:]: v, sin(2^k pi v_c) at c n + k, cos (same
+    order); returns the next column."""
+    for c in range(3):
+        out[i, col + c] = v[c]
+    two = out.dtype(2.0)
+    for c in range(3):
+        freq = out.dtype(wp.pi)  # 2^k pi rounded as torch rounds it: pi in the dtype, times 2^k (exact)
+        for k in range(n):
+            ang = v[c] * freq
+            out[i, col + 3 + c * n + k] = wp.sin(ang)
+            out[i, col + 3 + 3 * n + c * n + k] = wp.cos(ang)
+            freq = freq * two
+    return col + 3 + 6 * n
+
+
+@wp.kernel(enable_backward=False)
+def head_inputs(
+    grid: wp.array2d(dtype=Any),
+    res_x: int,
+    res_y: int,
+    res_z: int,
+    box: wp.array2d(dtype=Any),
+    probe: wp.array3d(dtype=Any),
+    probe_voxel: wp.array(dtype=Any),
+    probe_step: wp.array(dtype=Any),
+    x: wp.array2d(dtype=Any),
+    w: wp.array2d(dtype=Any),
+    dir_freqs: int,
+    pos_freqs: int,
+    probe_samples: int,
+    out: wp.array2d(dtype=Any),
+    coords: wp.array2d(dtype=Any),
+    t_exit: wp.array(dtype=Any),
+):
+    """The VisibilityHead's MLP input for one query (x[i], w[i]), one thread each (dim N):
+    out[i] = [feats (F) | fourier(w, dir_freqs) | fourier(2 unit - 1, pos_freqs) | probe (K)], with
+    unit = (x - lo) / (hi - lo), feats the trilinear lookup of the latent grid [X*Y*Z, F] at
+    coords[i] = unit * (res - 1) (written for the backward), probe k = log(1 + max(sigma, 0) h) of the
+    probe density [X, Y, Z] at clamp(x + k h w, lo, hi) (voxel coordinate (p - lo) / probe_voxel),
+    k = 1..K, h = probe_step[0]; and t_exit[i], the distance from x to the exit of the box [2, 3]."""
+    i = wp.tid()
+    zero = x.dtype(0.0)
+    one = x.dtype(1.0)
+    two = x.dtype(2.0)
+    ux = (x[i, 0] - box[0, 0]) / (box[1, 0] - box[0, 0])
+    uy = (x[i, 1] - box[0, 1]) / (box[1, 1] - box[0, 1])
+    uz = (x[i, 2] - box[0, 2]) / (box[1, 2] - box[0, 2])
+    cx = ux * x.dtype(float(res_x - 1))
+    cy = uy * x.dtype(float(res_y - 1))
+    cz = uz * x.dtype(float(res_z - 1))
+    coords[i, 0] = cx
+    coords[i, 1] = cy
+    coords[i, 2] = cz
+    bx, fx = _cell(cx, res_x)
+    by, fy = _cell(cy, res_y)
+    bz, fz = _cell(cz, res_z)
+    n_feat = grid.shape[1]
+    for f in range(n_feat):
+        acc = zero
+        for corner in range(8):  # the order of trilinear_forward
+            v = corner_index(corner, bx, by, bz, res_x, res_y, res_z)
+            acc += corner_weight(corner, fx, fy, fz) * grid[v, f]
+        out[i, f] = acc
+    col = _fourier(out, i, n_feat, wp.vector(w[i, 0], w[i, 1], w[i, 2]), dir_freqs)
+    col = _fourier(out, i, col, wp.vector(two * ux - one, two * uy - one, two * uz - one), pos_freqs)
+    h = probe_step[0]
+    for k in range(probe_samples):
+        hk = h * x.dtype(float(k + 1))
+        px = wp.min(wp.max(x[i, 0] + hk * w[i, 0], box[0, 0]), box[1, 0])
+        py = wp.min(wp.max(x[i, 1] + hk * w[i, 1], box[0, 1]), box[1, 1])
+        pz = wp.min(wp.max(x[i, 2] + hk * w[i, 2], box[0, 2]), box[1, 2])
+        sigma = _density_at(probe, (px - box[0, 0]) / probe_voxel[0], (py - box[0, 1]) / probe_voxel[1],
+                            (pz - box[0, 2]) / probe_voxel[2])
+        out[i, col + k] = _log1p(wp.max(sigma, zero) * h)
+    t_exit[i] = _box_exit(box, x, w, i)

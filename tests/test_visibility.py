@@ -6,9 +6,9 @@ import torch
 
 import gridnerf.data  # noqa: F401  (import order: data before reference)
 from gridnerf import ops
-from gridnerf.ops_visibility import occupancy_from_density, visibility_march
-from gridnerf.twins_visibility import (box_chord, constant_chord_closed_form, sphere_chord,
-                                       visibility_march_torch)
+from gridnerf.ops_visibility import head_inputs, occupancy_from_density, visibility_march
+from gridnerf.twins_visibility import (box_chord, box_exit, constant_chord_closed_form, head_forward_torch,
+                                       head_inputs_torch, head_probe_torch, sphere_chord, visibility_march_torch)
 from gridnerf.visibility import (Distiller, MarchGrid, VisibilityHead, distill_loss, evaluate_head,
                                  points_in_occupied, sample_directions)
 
@@ -230,12 +230,14 @@ def test_probe_reads_the_density_snapshot_along_w(device):
     w = unit(torch.randn(n, 3, generator=gen)).to(device)
     h = 0.75 * min(float(aabb[1, i] - aabb[0, i]) / (res[i] - 1) for i in range(3))
     assert abs(float(head.probe_step) - h) < 1e-6
-    got = head.probe(x, w)
+    got = head_probe_torch(head, x, w)
+    kernel = head.inputs(x, w)[0][:, -5:]  # the kernel's probe columns
     assert got.shape == (n, 5)
     for k in range(1, 6):
         p = torch.minimum(torch.maximum(x + k * h * w, aabb[0]), aabb[1])
         want = torch.log1p(sigma(p).clamp(min=0) * h)
         torch.testing.assert_close(got[:, k - 1], want, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(kernel[:, k - 1], want, rtol=1e-5, atol=1e-5)
     v, d = head(x, w)
     assert torch.isfinite(v).all() and torch.isfinite(d).all()
 
@@ -270,3 +272,152 @@ def test_probe_head_round_trips_through_its_file(tmp_path):
     assert legacy.probe_samples == 0
     for a, b in zip(old(x, w), legacy(x, w)):
         assert torch.equal(a, b)
+
+
+# ----------------------------------------------------------------------------------------- the head's inputs kernel
+
+HEAD_CASES = [  # feat_dim, probe_samples, dir_freqs, pos_freqs, latent grid resolution
+    (8, 8, 4, 2, (6, 5, 7)),
+    (5, 0, 0, 0, (2, 2, 2)),
+    (5, 8, 1, 3, (4, 4, 4)),
+    (8, 0, 4, 0, (9, 9, 9)),
+    (8, 8, 0, 2, (3, 7, 2)),
+]
+
+
+def head_case(device, dtype, n, feat_dim=8, probe=8, dir_freqs=4, pos_freqs=2, res=(6, 5, 7), seed=0):
+    """A head with a random latent grid [res, F] (not cubic unless res is) and a random probe snapshot (a few
+    negative densities: the clamp), moved to device / dtype, and n queries: x over the box grown by 10% on
+    each side (some outside), w unit."""
+    gen = torch.Generator().manual_seed(seed + 31 * n + feat_dim)
+    aabb = torch.tensor([[-1.0, -0.6, -1.3], [1.1, 0.7, 0.9]])
+    head = VisibilityHead(aabb, resolution=res[0], feat_dim=feat_dim, hidden=16, layers=2, dir_freqs=dir_freqs,
+                          pos_freqs=pos_freqs, probe_samples=probe, probe_spacing=0.8)
+    head.grid = torch.nn.Parameter(torch.randn(*res, feat_dim, generator=gen))
+    head._scale = torch.tensor(res, dtype=torch.float32) - 1
+    head.set_probe(torch.rand(9, 7, 11, generator=gen) * 6.0 - 0.3)
+    head = head.to(device=device, dtype=dtype)
+    ext = aabb[1] - aabb[0]
+    x = aabb[0] - 0.1 * ext + torch.rand(n, 3, generator=gen, dtype=torch.float64) * 1.2 * ext
+    w = unit(torch.randn(n, 3, generator=gen, dtype=torch.float64))
+    return head, x.to(device=device, dtype=dtype), w.to(device=device, dtype=dtype)
+
+
+def _tol(dtype):
+    return 1e-5 if dtype == torch.float32 else 1e-10
+
+
+@pytest.mark.parametrize("n", [1, 7, 1000])
+@pytest.mark.parametrize("case", HEAD_CASES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_head_inputs_kernel_matches_twin(device, n, case, dtype):
+    feat_dim, probe, dir_freqs, pos_freqs, res = case
+    head, x, w = head_case(device, dtype, n, feat_dim, probe, dir_freqs, pos_freqs, res)
+    with ops.poisoned_outputs():
+        got, t_exit = head.inputs(x, w)
+    want, t_want = head_inputs_torch(head, x, w)
+    n_in = feat_dim + 3 * (1 + 2 * dir_freqs) + 3 * (1 + 2 * pos_freqs) + probe
+    assert got.shape == want.shape == (n, n_in) and got.dtype == dtype
+    assert torch.isfinite(got).all() and torch.isfinite(t_exit).all()
+    tol = _tol(dtype)
+    torch.testing.assert_close(got, want.detach(), atol=tol, rtol=tol)
+    assert torch.equal(t_exit, t_want)
+    assert got.requires_grad and not t_exit.requires_grad
+
+
+@pytest.mark.parametrize("case", [HEAD_CASES[0], HEAD_CASES[1], HEAD_CASES[2]])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_head_inputs_grid_gradient_matches_twin(device, case, dtype):
+    feat_dim, probe, dir_freqs, pos_freqs, res = case
+    head, x, w = head_case(device, dtype, 777, feat_dim, probe, dir_freqs, pos_freqs, res, seed=1)
+    x.requires_grad_(True)
+    gen = torch.Generator().manual_seed(2)
+    n_in = head.mlp[0].in_features
+    r = torch.randn(777, n_in, generator=gen, dtype=torch.float64).to(device=device, dtype=dtype)
+    with ops.poisoned_outputs():
+        (head.inputs(x, w)[0] * r).sum().backward()
+    got = head.grid.grad.clone()
+    assert x.grad is None  # x, w and the probe carry no gradient
+    head.grid.grad = None
+    (head_inputs_torch(head, x.detach(), w)[0] * r).sum().backward()
+    tol = _tol(dtype)
+    torch.testing.assert_close(got, head.grid.grad, atol=10 * tol, rtol=tol)
+
+
+def test_head_inputs_gradcheck(device):
+    gen = torch.Generator().manual_seed(3)
+    aabb = torch.tensor([[-1.0, -0.5, -0.8], [0.9, 0.6, 1.2]], dtype=torch.float64, device=device)
+    grid = torch.randn(3, 2, 4, 2, generator=gen, dtype=torch.float64).to(device).requires_grad_(True)
+    x = (torch.rand(5, 3, generator=gen, dtype=torch.float64) * 2 - 1).to(device)
+    w = unit(torch.randn(5, 3, generator=gen, dtype=torch.float64)).to(device)
+    probe = torch.rand(4, 3, 5, generator=gen, dtype=torch.float64).to(device)
+    step = torch.full((), 0.1, dtype=torch.float64, device=device)
+    voxel = (aabb[1] - aabb[0]) / torch.tensor([3.0, 2.0, 4.0], dtype=torch.float64, device=device)
+
+    def f(g):
+        return head_inputs(g, x, w, aabb, 1, 2, 2, probe, step, voxel)[0]
+
+    assert torch.autograd.gradcheck(f, (grid,), eps=1e-6, atol=1e-8)
+
+
+def test_head_inputs_degenerate_directions_match_twin(device):
+    """t_exit follows ray_aabb_intersect's rules exactly: axis-aligned w (zero components, signed zeros), points
+    on the faces, edges and corners, outside the box (in and out of the slabs of w's zero components), w = 0 and
+    non-finite points; the other columns match the twin wherever x is finite."""
+    aabb = torch.tensor([[-1.0, -0.5, -0.8], [0.9, 0.6, 1.2]])
+    lo, hi = aabb[0].tolist(), aabb[1].tolist()
+    mid = [0.5 * (a + b) for a, b in zip(lo, hi)]
+    pts = [mid, lo, hi, [lo[0], mid[1], mid[2]], [hi[0], mid[1], mid[2]], [mid[0], lo[1], mid[2]],
+           [mid[0], hi[1], mid[2]], [mid[0], mid[1], lo[2]], [mid[0], mid[1], hi[2]], [lo[0], hi[1], mid[2]],
+           [hi[0], lo[1], hi[2]], [lo[0] - 0.3, mid[1], mid[2]], [hi[0] + 0.2, mid[1], mid[2]],
+           [mid[0], hi[1] + 0.1, mid[2]], [lo[0] - 0.5, lo[1] - 0.5, lo[2] - 0.5], [hi[0] + 2, hi[1] + 2, hi[2] + 2],
+           [mid[0], mid[1], lo[2] - 1.0], [float("nan"), mid[1], mid[2]], [float("inf"), mid[1], mid[2]]]
+    s = math.sqrt(0.5)
+    dirs = [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [s, s, 0], [-s, 0, s],
+            [0, -s, -s], [-0.0, 1, -0.0], [0.6, -0.0, 0.8], [0, 0, 0], [-0.0, -0.0, -0.0], [0.48, 0.6, 0.64]]
+    p = torch.tensor(pts).repeat_interleave(len(dirs), 0)
+    d = torch.tensor(dirs).repeat(len(pts), 1)
+    for dtype in (torch.float32, torch.float64):
+        head = VisibilityHead(aabb, resolution=5, feat_dim=3, probe_samples=4)
+        head.set_probe(torch.rand(6, 5, 7, generator=torch.Generator().manual_seed(4)) * 3)
+        head = head.to(device=device, dtype=dtype)
+        x, w = p.to(device=device, dtype=dtype), d.to(device=device, dtype=dtype)
+        with ops.poisoned_outputs():
+            got, t_exit = head.inputs(x, w)
+        want, t_want = head_inputs_torch(head, x, w)
+        assert torch.equal(t_exit, t_want)
+        assert torch.equal(t_want, box_exit(x, w, head.aabb))
+        assert (t_exit[torch.isnan(x).any(-1) | (w == 0).all(-1)] == 0).all()
+        finite = torch.isfinite(x).all(-1)
+        tol = _tol(dtype)
+        torch.testing.assert_close(got[finite], want[finite].detach(), atol=tol, rtol=tol)
+    # the head's own bound 0 <= D <= t_exit holds on these too (a NaN point gives NaN, as it always did)
+    v, dd = head(x, w)
+    assert ((dd >= 0) & (dd <= t_exit))[finite].all() and torch.isfinite(v[finite]).all()
+
+
+def test_head_inputs_empty_and_types(device):
+    head, x, w = head_case(device, torch.float32, 4)
+    got, t_exit = head.inputs(x[:0], w[:0])
+    assert got.shape == (0, head.mlp[0].in_features) and t_exit.shape == (0,)
+    with pytest.raises(TypeError):
+        head_inputs(head.grid, x.double(), w.double(), head.aabb, 4, 2)
+    with pytest.raises(ValueError):
+        head_inputs(head.grid, x, w, head.aabb, 4, 2, probe_samples=3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("probe", [0, 8])
+def test_head_forward_matches_twin_forward(device, dtype, probe):
+    """VisibilityHead.forward (the kernel's inputs) = the MLP on the twin's inputs; the same with float64
+    queries into a float32 head (cast to the head's dtype, answered in the query's)."""
+    head, x, w = head_case(device, dtype, 513, probe=probe, res=(5, 5, 5))
+    torch.nn.init.normal_(head.mlp[0].weight, std=0.5)  # inputs that matter
+    tol = _tol(dtype)
+    for a, b in zip(head(x, w), head_forward_torch(head, x, w)):
+        assert a.dtype == dtype
+        torch.testing.assert_close(a, b, atol=tol, rtol=tol)
+    if dtype == torch.float32:
+        for a, b in zip(head(x.double(), w.double()), head_forward_torch(head, x.double(), w.double())):
+            assert a.dtype == torch.float64
+            torch.testing.assert_close(a, b, atol=tol, rtol=tol)
