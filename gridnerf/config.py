@@ -62,7 +62,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"             # auto | cpu | cuda
     tf32: bool = True                # TensorFloat-32 matmuls for the MLPs on CUDA (Ampere and newer)
-    cuda_graph: bool = True          # replay the step as a CUDA graph once its shapes settle (CUDA only)
+    cuda_graph: bool = False         # replay the step as a CUDA graph once its shapes settle (CUDA only; not yet validated on a GPU)
     eval_every: int = 0              # 0 = only at the end
     log_every: int = 50
     checkpoint_every: int = 0        # 0 = only at the end
