@@ -7,6 +7,7 @@ NaN-poisoned memory (`poisoned_outputs()`) so that any element a kernel fails to
 from __future__ import annotations
 
 import contextlib
+import math
 
 import torch
 import warp as wp
@@ -61,13 +62,52 @@ def _warp_stream(device: torch.device):
     return stream
 
 
+_LAUNCHES: dict = {}
+
+
+def _signature(arg):
+    return (arg.dtype, arg.dim(), arg.device) if isinstance(arg, torch.Tensor) else type(arg)
+
+
+def _same_scalar(a, b) -> bool:
+    """b may replace a without repacking (same type and value; floats also the same sign of zero)."""
+    if type(a) is not type(b) or not a == b:
+        return False
+    return not isinstance(a, float) or math.copysign(1.0, a) == math.copysign(1.0, b)
+
+
 def launch(kernel, dim, inputs, outputs, device: torch.device):
-    """Launch a Warp kernel on torch tensors (converted with wp.from_torch) on torch's current stream."""
+    """Launch a Warp kernel on torch tensors on torch's current stream.
+
+    The first launch of a kernel with a given device, dimensionality and argument types resolves its
+    overload and records a launch command; later ones only re-point its parameters (array descriptors
+    from wp.from_torch(return_ctype=True)) and relaunch it. A plain wp.launch costs ~50 us of host time
+    (overload resolution, wp.array objects), several times a torch op, in a launch-bound training step.
+    """
     wp_device = _warp_device(device)
-    conv = [wp.from_torch(t, requires_grad=False) if isinstance(t, torch.Tensor) else t for t in inputs]
-    outs = [wp.from_torch(t, requires_grad=False) for t in outputs]
     stream = _warp_stream(device) if device.type == "cuda" else None
-    wp.launch(kernel, dim=dim, inputs=conv, outputs=outs, device=wp_device, stream=stream)
+    args = (*inputs, *outputs)
+    key = (kernel, str(device), 1 if isinstance(dim, int) else len(dim), tuple(map(_signature, args)))
+    entry = _LAUNCHES.get(key)
+    if entry is None:
+        conv = [wp.from_torch(t, requires_grad=False) if isinstance(t, torch.Tensor) else t for t in inputs]
+        outs = [wp.from_torch(t, requires_grad=False) for t in outputs]
+        cmd = wp.launch(kernel, dim=dim, inputs=conv, outputs=outs, device=wp_device, record_cmd=True)
+        cmd.fwd_args = None  # (kept for Warp's own captures, unused here) must not pin the first call's tensors
+        # [command, its dim, its scalar arguments]: unchanged ones are not packed again
+        _LAUNCHES[key] = [cmd, dim, {i: a for i, a in enumerate(args) if not isinstance(a, torch.Tensor)}]
+    else:
+        cmd, last_dim, scalars = entry
+        for i, arg in enumerate(args):
+            if isinstance(arg, torch.Tensor):
+                cmd.set_param_at_index_from_ctype(i, wp.from_torch(arg, requires_grad=False, return_ctype=True))
+            elif not _same_scalar(scalars[i], arg):
+                cmd.set_param_at_index(i, arg)
+                scalars[i] = arg
+        if dim != last_dim:
+            cmd.set_dim(dim)
+            entry[1] = dim
+    cmd.launch(stream)
 
 
 class _Trilinear(torch.autograd.Function):
