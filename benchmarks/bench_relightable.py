@@ -11,7 +11,6 @@ shadows, a baseline), plus the albedo PSNR, head accuracy, timings, device and t
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import platform
 import time
@@ -31,6 +30,8 @@ def _cpu_name() -> str:
 
 
 def main(argv=None):
+    from gridnerf.configfile import parse_field_override
+    from gridnerf.errors import ConfigError
     from gridnerf.relight_train import RelightTrainConfig
 
     defaults = RelightTrainConfig()
@@ -59,14 +60,12 @@ def main(argv=None):
 
     kw = {k: getattr(args, k) for k in ("steps", "hull_steps", "batch_rays", "resolution", "distill_steps",
                                         "geometry")}
-    fields = {f.name: f for f in dataclasses.fields(RelightTrainConfig)}
     for item in args.set:
-        key, _, value = item.partition("=")
-        if key not in fields:
-            ap.error(f"--set {item}: no config field {key!r}")
-        default = getattr(defaults, key)
-        parsed = json.loads(value) if value.strip()[:1] in "-0123456789tfn[{\"" else value  # bare words: strings
-        kw[key] = parsed if default is None or parsed is None else type(default)(parsed)
+        try:
+            key, value = parse_field_override(item, RelightTrainConfig)
+        except ConfigError as err:
+            ap.error(str(err))
+        kw[key] = value
     cfg = RelightTrainConfig(**kw)
 
     t0 = time.perf_counter()

@@ -303,6 +303,18 @@ def apply_overrides(raw: dict, sets: list[str] | None) -> dict:
     return out
 
 
+def parse_field_override(item: str, cls: type, where: str = "--set: ") -> tuple[str, Any]:
+    """'key=value' for a field of the dataclass cls (no section): (key, value) parsed and type-checked
+    as `--set` does for Config keys; ConfigError names the problem."""
+    if "=" not in item:
+        raise ConfigError(f"{where}{item!r}: expected key=value")
+    key, text = (part.strip() for part in item.split("=", 1))
+    types = _field_types(cls)
+    if key not in types:
+        raise _unknown(where, key, sorted(types))
+    return key, coerce(_parse_value(text, types[key]), types[key], key, where)
+
+
 def resolve_config(spec: str | Path | None = None, sets: list[str] | None = None,
                    extra: dict | None = None) -> Config:
     """Preset (name or path; None = 'default') -> parents merged -> `extra` raw dict -> --set -> Config."""

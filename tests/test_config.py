@@ -264,3 +264,25 @@ def test_apply_overrides_does_not_mutate():
     raw = {"train": {"steps": 3}}
     out = apply_overrides(raw, ["train.steps=4"])
     assert raw == {"train": {"steps": 3}} and out["train"]["steps"] == 4
+
+
+def test_parse_field_override_types_keys_like_set():
+    from dataclasses import dataclass
+
+    from gridnerf.configfile import parse_field_override
+
+    @dataclass
+    class Small:
+        steps: int = 3
+        rate: float = 0.5
+        name: str = "a"
+        flag: bool = False
+
+    assert parse_field_override("steps=12", Small) == ("steps", 12)
+    assert parse_field_override(" rate = 2 ", Small) == ("rate", 2.0)
+    assert parse_field_override("name=hello", Small) == ("name", "hello")
+    assert parse_field_override("flag=yes", Small) == ("flag", True)
+    for bad, needle in (("steps=", "must be int"), ("steps=1.5", "must be int"), ("stpes=1", "did you mean"),
+                        ("steps", "expected key=value")):
+        with pytest.raises(ConfigError, match=needle):
+            parse_field_override(bad, Small)
