@@ -132,21 +132,10 @@ def load_env_map(path, n_samples: int = 64, intensity=1.0) -> Light:
         if path.suffix.lower() == ".hdr":
             img = read_hdr(path)
         else:
-            import warnings
+            from .data.blender import decode_image
 
-            import imageio.v3 as iio
-
-            with warnings.catch_warnings():  # imageio's plugin probing warns about legacy plugins
-                warnings.simplefilter("ignore")
-                raw = np.asarray(iio.imread(path))
-            if raw.ndim == 2:  # grayscale
-                raw = raw[..., None]
-            if raw.ndim != 3 or raw.shape[0] < 1 or raw.shape[1] < 1:
-                raise ValueError(f"image of shape {raw.shape}")
-            if raw.shape[2] < 3:  # gray (+ alpha): the gray channel for r, g, b
-                raw = np.repeat(raw[..., :1], 3, axis=2)
-            scale = float(np.iinfo(raw.dtype).max) if np.issubdtype(raw.dtype, np.integer) else 1.0
-            img = raw[..., :3].astype(np.float32) / scale
+            raw = decode_image(path, "environment map")  # colour channels: gray repeated, alpha ignored
+            img = raw[..., :3] if raw.shape[2] >= 3 else np.repeat(raw[..., :1], 3, axis=2)
             img = np.where(img <= 0.04045, img / 12.92, ((img + 0.055) / 1.055) ** 2.4).astype(np.float32)
     except GridNerfError:
         raise

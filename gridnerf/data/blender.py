@@ -89,8 +89,9 @@ def resolve_image(root: Path, file_path, json_path: Path, where: str) -> Path:
     raise data_error(full, f"image not found ({where} of {json_path.name})")
 
 
-def read_image(path: Path, background: torch.Tensor, where: str) -> np.ndarray:
-    """[H, W, 3] float32 in [0, 1]; an alpha channel is composited over background (straight alpha)."""
+def decode_image(path: Path, where: str) -> np.ndarray:
+    """[H, W, C] float32 (C = 1..4: gray, gray + alpha, RGB, RGBA) as stored: integer formats scaled to
+    [0, 1], float formats (EXR, ...) untouched. DataError with one line for an unreadable file or shape."""
     try:
         with warnings.catch_warnings():  # imageio's plugin probing warns about legacy formats
             warnings.simplefilter("ignore")
@@ -100,15 +101,21 @@ def read_image(path: Path, background: torch.Tensor, where: str) -> np.ndarray:
         raise data_error(path, f"cannot read image ({where}): {first_sentence}") from None
     if np.issubdtype(img.dtype, np.integer):
         img = img.astype(np.float32) / np.iinfo(img.dtype).max
-    else:  # float formats (EXR): must be finite, clipped to [0, 1]
+    else:
         img = img.astype(np.float32)
-        if not np.isfinite(img).all():
-            raise data_error(path, f"image has non-finite pixel values ({where})")
-        img = np.clip(img, 0.0, 1.0)
     if img.ndim == 2:
         img = img[..., None]
     if img.ndim != 3 or img.shape[-1] not in (1, 2, 3, 4) or img.shape[0] == 0 or img.shape[1] == 0:
         raise data_error(path, f"unsupported image shape {tuple(img.shape)} ({where})")
+    return img
+
+
+def read_image(path: Path, background: torch.Tensor, where: str) -> np.ndarray:
+    """[H, W, 3] float32 in [0, 1]; an alpha channel is composited over background (straight alpha)."""
+    img = decode_image(path, where)
+    if not np.isfinite(img).all():  # float formats: must be finite, clipped to [0, 1]
+        raise data_error(path, f"image has non-finite pixel values ({where})")
+    img = np.clip(img, 0.0, 1.0)
     alpha = img[..., -1:] if img.shape[-1] in (2, 4) else None
     rgb = img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, -1)
     if alpha is not None:
