@@ -56,10 +56,14 @@ class StepGraph:
         self.failure: str | None = None
         self._refs: tuple = ()
         self._bitfield = None
+        self._demand = None
+        self._stream = None  # warm-up and capture stream (one, kept: Warp's stream cache knows it)
 
     def _current_refs(self) -> tuple:
         t = self.trainer
-        return (t.field.grid, t.optimizer, t.estimator.levels, t.estimator.aabb)
+        # everything the graph reads by address that Python may rebind (lr: _apply_lr; voxel scale: the field)
+        return (t.field.grid, t.optimizer, t.estimator.levels, t.estimator.aabb, t.field._voxel_scale,
+                *(g["lr"] for g in t.optimizer.param_groups))
 
     def _fits(self, n_rays: int, capacity: int) -> bool:
         refs = self._current_refs()
@@ -68,7 +72,7 @@ class StepGraph:
                 and self.trainer.estimator.bitfield.shape == self._bitfield.shape)
 
     def drop(self) -> None:
-        self.graph = self.static = self._bitfield = None
+        self.graph = self.static = self._bitfield = self._demand = None
         self._refs = ()
         self.eager_steps = 0
 
@@ -106,25 +110,36 @@ class StepGraph:
         cap = int(min(t.budget.max_samples, granule * math.ceil(GRAPH_HEADROOM * capacity / granule)))
         est.capacity = cap
         main = torch.cuda.current_stream(t.device)
-        side = torch.cuda.Stream(t.device)
+        if self._stream is None:
+            self._stream = torch.cuda.Stream(t.device)
+        side = self._stream  # warm up on the stream the graph is captured on (Warp's stream cache, cuBLAS)
         side.wait_stream(main)
         with torch.cuda.stream(side):
             result = t._device_step(n_rays)
         main.wait_stream(side)
+        eager_demand = est.demand
+        o, d, out, loss = result
+        for x in (o, d, out.rgb, out.opacity, out.depth, out.samples_per_ray, loss, eager_demand):
+            x.record_stream(main)  # side-stream blocks, read on the main stream from here on
         self.captures += 1
         graph = torch.cuda.CUDAGraph()
         try:
             graph.register_generator_state(t.generator)
-            with torch.cuda.graph(graph):
+            # the outer context restores the main stream even when capture_end raises (torch.cuda.graph's
+            # __exit__ then skips its own stream restore)
+            with torch.cuda.stream(main), torch.cuda.graph(graph, stream=side):
                 static = t._device_step(n_rays)
         except Exception as err:  # noqa: BLE001 (any capture failure: train on eagerly, say why once)
             self.failure = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
             self.drop()
+            est.demand = eager_demand  # not the failed capture's (never computed) count
             torch.cuda.synchronize(t.device)
             return result
         self.graph, self.static = graph, static
         self.rays, self.capacity = n_rays, cap
-        self._demand = est.demand
+        # the capture only recorded: its demand is filled by the first replay. This step's budget record
+        # (and the progress counter) must read the eager step's count.
+        self._demand, est.demand = est.demand, eager_demand
         self._bitfield = est.bitfield
         self._refs = self._current_refs()
         return result

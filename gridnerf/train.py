@@ -129,10 +129,14 @@ class Trainer:
             # launch, no host-to-device copy); a loaded state dict may bring a float or another device
             group["capturable"] = True
             lr = group["lr"]
-            if torch.is_tensor(lr) and lr.device == self.device and lr.dtype == torch.float32:
+            # by type and index: self.device is torch.device("cuda") (no index) for "auto"/"cuda", which
+            # never == a tensor's device (cuda:0); rebinding here every step would leave a captured graph
+            # reading the freed tensor
+            if (torch.is_tensor(lr) and lr.dtype == torch.float32 and lr.device.type == self.device.type
+                    and (self.device.index is None or lr.device.index == self.device.index)):
                 lr.fill_(base * scale)
             else:
-                group["lr"] = torch.full((), base * scale, device=self.device)
+                group["lr"] = torch.full((), base * scale, dtype=torch.float32, device=self.device)
 
     def _maybe_upsample(self):
         for s, res in self.resolution_schedule[1:]:

@@ -7,6 +7,7 @@ import torch
 
 from gridnerf.config import Config
 from gridnerf.data.procedural import make_procedural_scene
+from gridnerf.occupancy import SampleBudget
 from gridnerf.train import Trainer
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
@@ -39,26 +40,49 @@ def test_cpu_trainer_builds_no_graph(scene):
     assert trainer.step_graph is None and trainer.step_graph_reason == "not on CUDA"
 
 
+@pytest.fixture
+def synced_budget(monkeypatch):
+    """SampleBudget.plan uses the last record only once its copy has landed (an event query): which step
+    that is depends on host speed, so an eager and a graphed run would pick different ray counts and draw
+    different rays. Waiting for the copy makes both runs plan from the same records."""
+    plan = SampleBudget.plan
+
+    def synced(self):
+        if self._pending_rays and self._event is not None:
+            self._event.synchronize()
+        return plan(self)
+
+    monkeypatch.setattr(SampleBudget, "plan", synced)
+
+
 @cuda
-def test_cuda_graph_replay_follows_the_eager_step(scene):
-    """Same seeds, same rays: the losses and the trained field of the two trainers agree (up to the order
-    of atomic additions), across occupancy updates and an upsample."""
+def test_cuda_graph_replay_follows_the_eager_step(scene, synced_budget):
+    """Same seeds, same rays: the graphed run stays as close to an eager run as a second eager run does
+    (atomic additions make two eager runs differ a little), across occupancy updates and an upsample."""
     runs = {}
-    for graph in (False, True):
+    for name, graph in (("eager", False), ("eager_again", False), ("graph", True)):
         trainer = Trainer(small_config("cuda", graph), scene)
         losses = []
         trainer.train(callback=lambda tr, loss: losses.append(loss))
-        runs[graph] = trainer, torch.stack(losses).cpu()
-    eager, graphed = runs[False][0], runs[True][0]
+        runs[name] = trainer, torch.stack(losses).cpu()
+    (eager, loss_e), (again, loss_a), (graphed, loss_g) = runs["eager"], runs["eager_again"], runs["graph"]
     summary = graphed.step_graph.summary()
     assert summary["failure"] is None, summary
     assert summary["captures"] >= 2 and summary["replays"] >= 100, summary  # recaptured after the upsample
     assert eager.step_graph is None
-    torch.testing.assert_close(runs[True][1], runs[False][1], rtol=2e-2, atol=1e-4)
-    torch.testing.assert_close(graphed.field.grid, eager.field.grid, rtol=0.0, atol=2e-2)
-    a, b = eager.evaluate(with_ssim=False), graphed.evaluate(with_ssim=False)
-    assert abs(a.psnr - b.psnr) < 0.2, (a.psnr, b.psnr)
     assert int(graphed.global_step) == int(eager.global_step) == 160
+
+    def gap(a, b):
+        return float((a - b).abs().max())
+
+    noise_loss = gap(loss_a, loss_e)
+    noise_grid = gap(again.field.grid.detach(), eager.field.grid.detach())
+    # floors: the graph's capturable Adam rounds its bias correction on the device, the eager one on the host
+    floor = 1e-3 * float(loss_e.abs().max())
+    assert gap(loss_g, loss_e) <= 3 * noise_loss + floor, (gap(loss_g, loss_e), noise_loss)
+    assert gap(graphed.field.grid.detach(), eager.field.grid.detach()) <= 3 * noise_grid + 1e-3
+    psnr = {name: trainer.evaluate(with_ssim=False).psnr for name, (trainer, _) in runs.items()}
+    assert abs(psnr["graph"] - psnr["eager"]) <= 3 * abs(psnr["eager_again"] - psnr["eager"]) + 0.05, psnr
 
 
 @cuda
@@ -66,13 +90,14 @@ def test_cuda_graph_steps_do_not_synchronise(scene):
     trainer = Trainer(small_config("cuda", True), scene)
     trainer.train(steps=60)
     assert trainer.step_graph.graph is not None, trainer.step_graph.summary()
+    replays = trainer.step_graph.replays
     torch.cuda.set_sync_debug_mode("error")
     try:
         for _ in range(20):  # includes two occupancy updates
             trainer.step()
     finally:
         torch.cuda.set_sync_debug_mode("default")
-    assert trainer.step_graph.replays >= 20
+    assert trainer.step_graph.replays - replays == 20, trainer.step_graph.summary()  # these very steps
 
 
 @cuda
@@ -85,3 +110,10 @@ def test_cuda_graph_learning_rate_follows_the_schedule(scene):
     lrs = {g["name"]: float(g["lr"]) for g in trainer.optimizer.param_groups}
     assert lrs["grid"] == pytest.approx(tc.lr_grid * scale, rel=1e-6)
     assert lrs["mlp"] == pytest.approx(tc.lr_mlp * scale, rel=1e-6)
+    # the graph reads the lr tensors it captured: they must be these very (updated in place) tensors
+    sg = trainer.step_graph
+    assert sg.graph is not None, sg.summary()
+    before, replays = [g["lr"] for g in trainer.optimizer.param_groups], sg.replays
+    trainer.step()
+    assert sg.replays == replays + 1, sg.summary()
+    assert all(g["lr"] is t for g, t in zip(trainer.optimizer.param_groups, before))
