@@ -3,7 +3,9 @@
 # the cuda tests, then a short joint-distilled lego run, the NeRV head benchmark on its head, a post-hoc
 # `gridnerf distill` and the benchmark again (issue 7). PARTS picks (default "bench tests nerv"), so the
 # burst can be split over two calls; each part has its own time limit, so a cut-off call still returns
-# what ran. BENCH_ARGS adds arguments to the bench (e.g. "--set train.cuda_graph=false").
+# what ran. BENCH_ARGS adds arguments to the bench (e.g. "--set train.cuda_graph=true"). Two more parts on
+# request: "graph" (time-to-PSNR at 30/60 s and a step profile, eager against train.cuda_graph=true) and
+# "profile" (benchmarks/profile_render.py on the nerv part's run, or on PROFILE_RUN).
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
 OUT=${OUT:-/tmp/out}
@@ -17,7 +19,7 @@ if [[ " $PARTS " == *" bench "* ]]; then
     timeout "${BENCH_S:-400}" bash benchmarks/gpu_bench.sh lego ${BENCH_ARGS:-}
 fi
 if [[ " $PARTS " == *" tests "* ]]; then
-  timeout "${TEST_S:-80}" bash benchmarks/gpu_bench.sh tests
+  timeout "${TEST_S:-150}" bash benchmarks/gpu_bench.sh tests
 fi
 if [[ " $PARTS " == *" nerv "* ]]; then
   timeout "${NERV_S:-240}" sh -c "python3 -P -m gridnerf train --config lego --data /tmp/lego_400 --device cuda \
@@ -27,4 +29,13 @@ if [[ " $PARTS " == *" nerv "* ]]; then
     2>&1 | tail -3; python3 -P -m gridnerf distill /tmp/run_vis --steps ${DISTILL_STEPS:-4000} --device cuda \
     > $OUT/distill.log 2>&1; tail -2 $OUT/distill.log; python3 -P benchmarks/bench_visibility.py --run /tmp/run_vis \
     --pairs 1000000 --out $OUT/visibility_distill.json 2>&1 | tail -3"
+fi
+if [[ " $PARTS " == *" graph "* ]]; then
+  timeout "${GRAPH_S:-240}" python3 -P benchmarks/sweep.py --data /tmp/lego_400 --config lego --budgets 30,60 \
+    --eval-views 10 --profile 20 --variant eager: --variant graph:train.cuda_graph=true --out "$OUT/graph_sweep.json" \
+    2>&1 | grep -v Warning | grep "^\[" | cut -c1-400
+fi
+if [[ " $PARTS " == *" profile "* ]]; then
+  timeout "${PROFILE_S:-60}" python3 -P benchmarks/profile_render.py --run "${PROFILE_RUN:-/tmp/run_vis}" --views 3 \
+    --out "$OUT/render_profile.json" 2>&1 | head -30
 fi
