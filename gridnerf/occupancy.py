@@ -372,7 +372,8 @@ class OccupancyGrid(nn.Module):
             idx = ray_idx.long()
             sigma = field.density(rays_o[idx] + mid[:, None] * rays_d[idx]).to(t0.dtype)
             keep = transmittance_before(sigma, t0, t1, ray_idx, rays_o.shape[0]) >= self.early_stop_eps
-            ray_idx, t0, t1 = ray_idx[keep], t0[keep], t1[keep]
+            kept = keep.nonzero().squeeze(1)  # one host sync for the three gathers (a mask index syncs each)
+            ray_idx, t0, t1 = ray_idx[kept], t0[kept], t1[kept]
         near, far = ray_aabb_intersect(rays_o, rays_d, self.scene_aabb.to(rays_o))
         box = torch.where(far > near, torch.ceil(far / step - 0.5) - torch.ceil(near / step - 0.5), 0.0).sum()
         self._stats["rays"] += rays_o.shape[0]
