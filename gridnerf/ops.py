@@ -128,14 +128,18 @@ class _Trilinear(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         (coords,) = ctx.saved_tensors
-        shape = ctx.grid_shape
-        grad_grid = torch.zeros(shape[0] * shape[1] * shape[2], shape[3], dtype=grad_out.dtype,
-                                device=grad_out.device)
-        if coords.shape[0] > 0:
-            launch(trilinear_kernels.trilinear_backward, (coords.shape[0], shape[3]),
-                   [grad_out.contiguous(), coords, shape[0], shape[1], shape[2]], [grad_grid],
-                   grad_out.device)
-        return grad_grid.view(shape), None
+        return trilinear_grid_grad(grad_out.contiguous(), coords, ctx.grid_shape), None
+
+
+def trilinear_grid_grad(grad_out: torch.Tensor, coords: torch.Tensor, grid_shape) -> torch.Tensor:
+    """The gradient [X, Y, Z, F] of a trilinear lookup's grid from the gradient of its output [N, F] (any
+    strides: Warp arrays keep torch's) at coords [N, 3] in voxel units: atomic scatter-add."""
+    x, y, z, feats = grid_shape
+    grad_grid = torch.zeros(x * y * z, feats, dtype=grad_out.dtype, device=grad_out.device)
+    if coords.shape[0] > 0:
+        launch(trilinear_kernels.trilinear_backward, (coords.shape[0], feats), [grad_out, coords, x, y, z],
+               [grad_grid], grad_out.device)
+    return grad_grid.view(grid_shape)
 
 
 def trilinear(grid: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import torch
 
-from .kernels import trilinear as trilinear_kernels
 from .kernels import visibility as visibility_kernels
-from .ops import _alloc, launch
+from .ops import _alloc, launch, trilinear_grid_grad
 
 
 def visibility_march(density: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor, w: torch.Tensor,
@@ -87,14 +86,9 @@ class _HeadInputs(torch.autograd.Function):
         if not ctx.needs_input_grad[0]:
             return (None,) * 10
         (coords,) = ctx.saved_tensors
-        shape = ctx.grid_shape
-        grad_grid = torch.zeros(shape[0] * shape[1] * shape[2], shape[3], dtype=g_inputs.dtype,
-                                device=g_inputs.device)
-        if coords.shape[0] > 0:
-            # the first F columns, as a strided view (Warp arrays keep torch's strides: no copy)
-            launch(trilinear_kernels.trilinear_backward, (coords.shape[0], shape[3]),
-                   [g_inputs[:, :shape[3]], coords, shape[0], shape[1], shape[2]], [grad_grid], g_inputs.device)
-        return (grad_grid.view(shape),) + (None,) * 9
+        feats = ctx.grid_shape[3]
+        # the first F columns, as a strided view (no copy)
+        return (trilinear_grid_grad(g_inputs[:, :feats], coords, ctx.grid_shape),) + (None,) * 9
 
 
 def head_inputs(grid: torch.Tensor, x: torch.Tensor, w: torch.Tensor, aabb: torch.Tensor, dir_freqs: int,
