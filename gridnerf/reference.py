@@ -105,6 +105,14 @@ def uniform_samples(rays_o, rays_d, aabb, step: float):
     return ray_indices, t0.reshape(-1), t1.reshape(-1)
 
 
+def live_samples(ray_indices: torch.Tensor, t_start: torch.Tensor, t_end: torch.Tensor):
+    """uniform_samples' samples without its dead slots (t_start == t_end): the same render (a dead slot adds
+    exactly nothing), with the field queried only inside the box. Every ray has the longest ray's slot
+    count, so on a 400x400 lego view about 45% of the slots are dead. One host sync (the count)."""
+    kept = (t_end > t_start).nonzero().squeeze(1)
+    return ray_indices[kept], t_start[kept], t_end[kept]
+
+
 def render_rays_dense(field, rays_o, rays_d, aabb, step: float, background=None, chunk: int = 1 << 16,
                       max_samples: int = 1 << 22):
     """The oracle renderer: march every ray across the whole box at a fixed step, no skipping.
@@ -124,7 +132,7 @@ def render_rays_dense(field, rays_o, rays_d, aabb, step: float, background=None,
     outs = []
     for s in range(0, rays_o.shape[0], chunk):
         o, d = rays_o[s:s + chunk], rays_d[s:s + chunk]
-        ray_idx, t0, t1 = uniform_samples(o, d, aabb.to(o), step)
+        ray_idx, t0, t1 = live_samples(*uniform_samples(o, d, aabb.to(o), step))
         mid = 0.5 * (t0 + t1)
         x = o[ray_idx] + mid[:, None] * d[ray_idx]
         sigma, rgb = field.query(x, d[ray_idx])

@@ -5,7 +5,7 @@ import torch
 
 from .data.rays import unit_directions
 from .ops import composite
-from .reference import uniform_samples
+from .reference import live_samples, uniform_samples
 from .types import RenderOutput
 
 
@@ -47,7 +47,7 @@ def packed_samples(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torc
     host sync is needed to cut it off.
     """
     if estimator is None:
-        ray_idx, t0, t1 = uniform_samples(rays_o, rays_d, aabb, step)
+        ray_idx, t0, t1 = live_samples(*uniform_samples(rays_o, rays_d, aabb, step))
     else:
         ray_idx, t0, t1 = estimator.sample(field, rays_o, rays_d, step)
         rays_o = torch.cat([rays_o, rays_o.new_zeros(1, 3)])

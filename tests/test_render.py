@@ -76,3 +76,40 @@ def test_dense_reference_bounds_samples_per_chunk(device):
     assert len(sizes) > 1 and max(sizes) <= 1000
     for name in ("rgb", "opacity", "depth", "samples_per_ray"):
         torch.testing.assert_close(getattr(split, name), getattr(whole, name), rtol=0, atol=1e-6)
+
+
+def test_dense_paths_query_only_live_samples_and_render_the_same(device):
+    """uniform_samples gives every ray the longest ray's slot count; both uniform renderers drop the dead
+    slots before the field query, and the image equals compositing every slot (float64)."""
+    from gridnerf.reference import composite_torch, live_samples, uniform_samples
+
+    torch.manual_seed(3)
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], device=device, dtype=torch.float64)
+    field = VoxelField(aabb, resolution=9, feat_dim=4, hidden=16, geo_feat_dim=3, sh_degree=1,
+                       density_shift=0.0, init_scale=1.0).to(device).double()
+    o, d = random_rays(200, torch.Generator().manual_seed(3), device, torch.float64)
+    step = 2 * 3 ** 0.5 / 64
+    bg = torch.ones(3, device=device, dtype=torch.float64)
+    ray_idx, t0, t1 = uniform_samples(o, d, aabb, step)
+    live = t1 > t0
+    assert (~live).sum() > 0.2 * live.numel()  # the padding is real
+    kept = live_samples(ray_idx, t0, t1)
+    assert torch.equal(kept[0], ray_idx[live]) and torch.equal(kept[1], t0[live]) and torch.equal(kept[2], t1[live])
+    sizes = []
+    query = field.query
+
+    def counting_query(x, dirs):
+        sizes.append(x.shape[0])
+        return query(x, dirs)
+
+    with torch.no_grad():
+        mid = 0.5 * (t0 + t1)
+        sigma, rgb = field.query(o[ray_idx] + mid[:, None] * d[ray_idx], d[ray_idx])
+        every_slot = composite_torch(sigma, rgb, t0, t1, ray_idx, o.shape[0], bg)
+        field.query = counting_query
+        dense = render_rays_dense(field, o, d, aabb, step, bg)
+        fast = render_rays(field, o, d, aabb, step, bg)
+    assert sizes == [int(live.sum())] * 2
+    for out in (dense, fast):
+        for a, b in zip((out.rgb, out.opacity, out.depth), every_slot):
+            torch.testing.assert_close(a, b, rtol=0.0, atol=1e-12)
