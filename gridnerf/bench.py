@@ -64,9 +64,18 @@ def time_render(trainer, split_name: str = "test", mode: str = "accelerated", ma
     _sync(dev)
     seconds = time.perf_counter() - start
     rays = n * cams.width * cams.height
-    return {"psnr": float(torch.stack(psnrs).mean()), "seconds": seconds, "ms_per_view": 1e3 * seconds / n,
-            "samples_per_ray": float(torch.stack(spr).mean()), "rays_per_second": rays / seconds, "views": n,
-            "per_view_psnr": [float(p) for p in psnrs]}
+    result = {"psnr": float(torch.stack(psnrs).mean()), "seconds": seconds, "ms_per_view": 1e3 * seconds / n,
+              "samples_per_ray": float(torch.stack(spr).mean()), "rays_per_second": rays / seconds, "views": n,
+              "per_view_psnr": [float(p) for p in psnrs]}
+    est = trainer.estimator
+    if mode == "accelerated" and est is not None:  # where the samples go, counted on view 0 after the timing
+        est.reset_stats()
+        render(0)
+        stats = est.sample_stats()
+        est.reset_stats(enabled=False)
+        result.update(marched_per_ray=stats["marched_samples"] / max(1, stats["rays"]),
+                      terminated_fraction=stats["terminated_fraction"], box_skipped_fraction=stats["skipped_fraction"])
+    return result
 
 
 def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress=None) -> dict:

@@ -182,7 +182,7 @@ class OccupancyGrid(nn.Module):
         self._tightened = False
         self.capacity = max_samples
         self.demand = torch.zeros((), dtype=torch.int64, device=dev)
-        self.reset_stats()
+        self._stats = None  # rendering sample counters: off until reset_stats() starts them
 
     @classmethod
     def from_config(cls, cfg, aabb: torch.Tensor, step: float, early_stop_eps: float = 1e-4, seed: int = 0):
@@ -374,21 +374,26 @@ class OccupancyGrid(nn.Module):
             keep = transmittance_before(sigma, t0, t1, ray_idx, rays_o.shape[0]) >= self.early_stop_eps
             kept = keep.nonzero().squeeze(1)  # one host sync for the three gathers (a mask index syncs each)
             ray_idx, t0, t1 = ray_idx[kept], t0[kept], t1[kept]
-        near, far = ray_aabb_intersect(rays_o, rays_d, self.scene_aabb.to(rays_o))
-        box = torch.where(far > near, torch.ceil(far / step - 0.5) - torch.ceil(near / step - 0.5), 0.0).sum()
-        self._stats["rays"] += rays_o.shape[0]
-        self._stats["box_samples"] = self._stats["box_samples"] + box  # a device sum: read in sample_stats()
-        self._stats["marched_samples"] += marched
-        self._stats["rendered_samples"] += t0.shape[0]
+        if self._stats is not None:
+            near, far = ray_aabb_intersect(rays_o, rays_d, self.scene_aabb.to(rays_o))
+            box = torch.where(far > near, torch.ceil(far / step - 0.5) - torch.ceil(near / step - 0.5), 0.0).sum()
+            self._stats["rays"] += rays_o.shape[0]
+            self._stats["box_samples"] = self._stats["box_samples"] + box  # a device sum: read in sample_stats()
+            self._stats["marched_samples"] += marched
+            self._stats["rendered_samples"] += t0.shape[0]
         return ray_idx, t0, t1
 
-    def reset_stats(self) -> None:
-        self._stats = {"rays": 0, "box_samples": 0, "marched_samples": 0, "rendered_samples": 0}
+    def reset_stats(self, enabled: bool = True) -> None:
+        """Start (or restart) counting the rendering samples; enabled=False stops. Counting is off until
+        started: the dense-sample count of the box costs ~25 small ops a render chunk."""
+        self._stats = {"rays": 0, "box_samples": 0, "marched_samples": 0, "rendered_samples": 0} if enabled else None
 
     def sample_stats(self) -> dict:
         """Counters of the rendering (no-grad) samples since reset_stats(), and the derived fractions:
         skipped_fraction (of the dense samples in the scene box, skipped as empty), terminated_fraction (of
         the marched samples, dropped by early termination), samples_per_ray (rendered)."""
+        if self._stats is None:
+            raise RuntimeError("sample_stats(): call reset_stats() before rendering to count samples")
         s = dict(self._stats)
         s["box_samples"] = int(s["box_samples"])
         s["skipped_fraction"] = 1.0 - s["marched_samples"] / max(1, s["box_samples"])

@@ -20,6 +20,8 @@ def test_bench_compare_dense_writes_the_contract(tmp_path):
             assert entry[key] > 0, (name, key)
     assert bench["dense"]["samples_per_ray"] > bench["accelerated"]["samples_per_ray"]
     assert 0 < bench["skipped_fraction"] < 1 and bench["speedup"] > 0
+    acc = bench["accelerated"]  # where the accelerated samples go (counted on one view)
+    assert acc["marched_per_ray"] > 0 and 0 <= acc["terminated_fraction"] < 1 and 0 < acc["box_skipped_fraction"] < 1
     assert set(bench["time_to_psnr"]) == {"skipping", "no_skipping"}
     for curve in bench["time_to_psnr"].values():
         assert [p["budget"] for p in curve] == [1.0, 2.0]
