@@ -17,6 +17,17 @@ def random_rays(n, gen, device, dtype=torch.float32):
     return o.to(dtype).to(device), d.to(dtype).to(device)
 
 
+def count_queries(field, sizes: list) -> None:
+    """From now on, field.query appends the size of each query to `sizes`."""
+    query = field.query
+
+    def counting_query(x, dirs):
+        sizes.append(x.shape[0])
+        return query(x, dirs)
+
+    field.query = counting_query
+
+
 def test_accelerated_equals_reference_fp32(device):
     gen = torch.Generator().manual_seed(0)
     torch.manual_seed(0)
@@ -63,15 +74,9 @@ def test_dense_reference_bounds_samples_per_chunk(device):
     o, d = random_rays(97, torch.Generator().manual_seed(2), device)
     step = 2 * 3 ** 0.5 / 64
     sizes = []
-    query = field.query
-
-    def counting_query(x, dirs):
-        sizes.append(x.shape[0])
-        return query(x, dirs)
-
     with torch.no_grad():
         whole = render_rays_dense(field, o, d, aabb, step, torch.ones(3, device=device))
-        field.query = counting_query
+        count_queries(field, sizes)
         split = render_rays_dense(field, o, d, aabb, step, torch.ones(3, device=device), max_samples=1000)
     assert len(sizes) > 1 and max(sizes) <= 1000
     for name in ("rgb", "opacity", "depth", "samples_per_ray"):
@@ -96,17 +101,11 @@ def test_dense_paths_query_only_live_samples_and_render_the_same(device):
     kept = live_samples(ray_idx, t0, t1)
     assert torch.equal(kept[0], ray_idx[live]) and torch.equal(kept[1], t0[live]) and torch.equal(kept[2], t1[live])
     sizes = []
-    query = field.query
-
-    def counting_query(x, dirs):
-        sizes.append(x.shape[0])
-        return query(x, dirs)
-
     with torch.no_grad():
         mid = 0.5 * (t0 + t1)
         sigma, rgb = field.query(o[ray_idx] + mid[:, None] * d[ray_idx], d[ray_idx])
         every_slot = composite_torch(sigma, rgb, t0, t1, ray_idx, o.shape[0], bg)
-        field.query = counting_query
+        count_queries(field, sizes)
         dense = render_rays_dense(field, o, d, aabb, step, bg)
         fast = render_rays(field, o, d, aabb, step, bg)
     assert sizes == [int(live.sum())] * 2
