@@ -70,9 +70,10 @@ def _signature(arg):
 
 
 def _same_scalar(a, b) -> bool:
-    """b may replace a without repacking (same type and value; floats also the same sign of zero)."""
+    """b may replace a without repacking (same type and value; floats, Warp's too, the same sign of zero)."""
     if type(a) is not type(b) or not a == b:
         return False
+    a, b = getattr(a, "value", a), getattr(b, "value", b)  # wp.float32(x).value is x
     return not isinstance(a, float) or math.copysign(1.0, a) == math.copysign(1.0, b)
 
 

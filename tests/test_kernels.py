@@ -179,3 +179,16 @@ def test_ray_without_samples_gives_background(device):
     torch.testing.assert_close(out[0], bg)
     torch.testing.assert_close(out[4], bg)
     assert opacity[0] == 0 and depth[0] == 0 and opacity[4] == 0
+
+
+def test_launch_cache_repacks_only_changed_scalars():
+    """ops.launch keeps a recorded command per kernel and argument types: a scalar equal to the last one
+    is not packed again, but a zero of the other sign (or another type) is."""
+    import warp as wp
+
+    from gridnerf.ops import _same_scalar
+
+    assert _same_scalar(3, 3) and not _same_scalar(3, 4) and not _same_scalar(1, 1.0)
+    assert _same_scalar(0.5, 0.5) and not _same_scalar(0.0, -0.0)
+    assert _same_scalar(wp.float32(0.25), wp.float32(0.25)) and not _same_scalar(wp.float32(0.0), wp.float32(-0.0))
+    assert not _same_scalar(wp.float32(0.25), wp.float64(0.25))
