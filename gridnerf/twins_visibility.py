@@ -150,7 +150,8 @@ def head_inputs_torch(head, x: torch.Tensor, w: torch.Tensor):
     (MLP input [N, n_in], t_exit [N]); differentiable in head.grid (through ops.trilinear)."""
     lo, hi = head.aabb[0], head.aabb[1]
     unit = (x - lo) / (hi - lo)  # 0..1 across the box
-    feats = ops.trilinear(head.grid, (unit * head._scale).contiguous())
+    scale = torch.tensor(head.grid.shape[:3], dtype=x.dtype, device=x.device) - 1  # voxels across the box
+    feats = ops.trilinear(head.grid, (unit * scale).contiguous())
     inputs = [feats, fourier_encode(w, head.dir_freqs), fourier_encode(2.0 * unit - 1.0, head.pos_freqs)]
     if head.probe_samples:
         inputs.append(head_probe_torch(head, x, w))

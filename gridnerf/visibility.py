@@ -44,10 +44,6 @@ class VisibilityHead(nn.Module):
         self.probe_spacing = probe_spacing
         self.grid = nn.Parameter(torch.empty(resolution, resolution, resolution, feat_dim)
                                  .uniform_(-init_scale, init_scale))
-        # voxels per unit of the normalised box, as a buffer: a torch.tensor(..., device=cuda) built in
-        # forward() would be a host-to-device copy, i.e. a stream sync, on every query
-        self.register_buffer("_scale", torch.tensor(self.grid.shape[:3], dtype=torch.float32) - 1,
-                             persistent=False)
         # the probe's density grid [X, Y, Z, 1] and its spacing h (0-d); a 2^3 zero grid until set_probe
         self.register_buffer("probe_density", torch.zeros(2, 2, 2, 1))
         self.register_buffer("probe_step", torch.zeros(()))

@@ -294,7 +294,6 @@ def head_case(device, dtype, n, feat_dim=8, probe=8, dir_freqs=4, pos_freqs=2, r
     head = VisibilityHead(aabb, resolution=res[0], feat_dim=feat_dim, hidden=16, layers=2, dir_freqs=dir_freqs,
                           pos_freqs=pos_freqs, probe_samples=probe, probe_spacing=0.8)
     head.grid = torch.nn.Parameter(torch.randn(*res, feat_dim, generator=gen))
-    head._scale = torch.tensor(res, dtype=torch.float32) - 1
     head.set_probe(torch.rand(9, 7, 11, generator=gen) * 6.0 - 0.3)
     head = head.to(device=device, dtype=dtype)
     ext = aabb[1] - aabb[0]
