@@ -249,8 +249,7 @@ def restore_trainer(trainer, state: dict, path: Path | str = "checkpoint", rng: 
         raise CheckpointError(f"{path}: does not fit this config ({_one_line(e)})") from None
     trainer.global_step = int(state["global_step"])
     trainer.train_seconds = float(state["train_seconds"])
-    if hasattr(trainer, "_apply_lr"):  # the schedule's lr at this step, as a float or a device tensor
-        trainer._apply_lr()
+    trainer.settle_param_groups()  # the loaded groups as this trainer steps them, at this step's lr
     if not rng:
         return
     try:

@@ -89,7 +89,6 @@ class StepGraph:
             if self._may_capture(n_rays):
                 return self._capture(n_rays, capacity)
             self.eager_steps += 1
-            t.estimator.capacity = capacity
             return t._device_step(n_rays)
         est = t.estimator
         if est.bitfield is not self._bitfield:  # an occupancy update built a new one

@@ -114,6 +114,23 @@ class Trainer:
         ], betas=(0.9, 0.99), eps=1e-15, fused=True, capturable=self.step_graph is not None)
         if state is not None:
             self.optimizer.load_state_dict(state)
+        self.settle_param_groups()
+
+    def settle_param_groups(self) -> None:
+        """After the optimiser is built or its state loaded (a checkpoint of a graph run brings capturable
+        and tensor learning rates, one of an eager run floats): with a step graph, capturable and each lr a
+        float32 device tensor that the graph reads and _apply_lr updates in place; else floats. Then the
+        schedule's lr for the current step."""
+        for group in self.optimizer.param_groups:
+            group["capturable"] = self.step_graph is not None
+            lr = group["lr"]
+            if self.step_graph is None:
+                group["lr"] = float(lr)
+            # by type and index: self.device is torch.device("cuda") (no index) for "auto"/"cuda", which
+            # never == a tensor's device (cuda:0)
+            elif not (torch.is_tensor(lr) and lr.dtype == torch.float32 and lr.device.type == self.device.type
+                      and (self.device.index is None or lr.device.index == self.device.index)):
+                group["lr"] = torch.full((), float(lr), dtype=torch.float32, device=self.device)
         self._apply_lr()
 
     def _apply_lr(self):
@@ -122,21 +139,10 @@ class Trainer:
         scale = tc.lr_decay ** frac
         for group in self.optimizer.param_groups:
             base = tc.lr_grid if group["name"] == "grid" else tc.lr_mlp
-            if self.step_graph is None:  # (a checkpoint of a graph run may bring capturable and a tensor)
-                group["lr"], group["capturable"] = base * scale, False
-                continue
-            # a replayed graph reads the learning rate from device memory: update it in place (a fill
-            # launch, no host-to-device copy); a loaded state dict may bring a float or another device
-            group["capturable"] = True
-            lr = group["lr"]
-            # by type and index: self.device is torch.device("cuda") (no index) for "auto"/"cuda", which
-            # never == a tensor's device (cuda:0); rebinding here every step would leave a captured graph
-            # reading the freed tensor
-            if (torch.is_tensor(lr) and lr.dtype == torch.float32 and lr.device.type == self.device.type
-                    and (self.device.index is None or lr.device.index == self.device.index)):
-                lr.fill_(base * scale)
+            if torch.is_tensor(group["lr"]):  # in place (a fill launch): a captured graph reads this tensor
+                group["lr"].fill_(base * scale)
             else:
-                group["lr"] = torch.full((), base * scale, dtype=torch.float32, device=self.device)
+                group["lr"] = base * scale
 
     def _maybe_upsample(self):
         for s, res in self.resolution_schedule[1:]:
@@ -183,12 +189,11 @@ class Trainer:
             if self.estimator.update(self.global_step, self.field.density):  # every update_every steps
                 self.after_occupancy_update()
             n_rays, capacity = self.budget.plan()  # from an earlier step's demand: no sync
+            self.estimator.capacity = capacity  # (a replayed graph keeps the buffer it was captured with)
         self._step_index.fill_(self.global_step)
         if self.step_graph is not None:
             o, d, out, loss = self.step_graph.step(n_rays, capacity)
         else:
-            if self.estimator is not None:
-                self.estimator.capacity = capacity
             o, d, out, loss = self._device_step(n_rays)
         if self.budget is not None:
             self.budget.record(self.estimator.demand, n_rays)
