@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-import warnings
 from pathlib import Path
 
 import torch
@@ -26,8 +25,7 @@ def main(argv=None) -> int:
     if args.views < 1 or args.chunk < 0:
         ap.error("--views must be >= 1 and --chunk >= 0")
 
-    from torch.profiler import ProfilerActivity, profile
-
+    from gridnerf.bench import profile_tables, synchronising_calls
     from gridnerf.cli import load_run
     from gridnerf.rundir import RunDir
     from gridnerf.train import resolve_device
@@ -50,25 +48,13 @@ def main(argv=None) -> int:
     render_all()
     sync()
     ms = 1e3 * (time.perf_counter() - start) / n
-    syncs = []
-    if dev.type == "cuda":
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            torch.cuda.set_sync_debug_mode("warn")
-            trainer.render_view(split, 0)
-            torch.cuda.set_sync_debug_mode("default")
-        syncs = [str(w.message)[:300] for w in caught]
-    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
-    with profile(activities=acts) as prof:
-        render_all()
-        sync()
-    sort = "cuda_time_total" if dev.type == "cuda" else "cpu_time_total"
+    syncs = [m[:300] for m in synchronising_calls(lambda: trainer.render_view(split, 0), dev)]
+    table, cpu_table = profile_tables(render_all, dev)
     result = {"run": args.run, "device": str(dev),
               "gpu": torch.cuda.get_device_name(dev) if dev.type == "cuda" else None,
               "views": n, "chunk": trainer.cfg.render.chunk, "ms_per_view": ms,
               "grid_resolution": list(trainer.field.resolution), "syncs_per_view": len(syncs), "syncs": syncs,
-              "table": prof.key_averages().table(sort_by=sort, row_limit=30),
-              "cpu_table": prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20)}
+              "table": table, "cpu_table": cpu_table}
     print(f"{ms:.2f} ms/view over {n} views (chunk {result['chunk']}), {len(syncs)} syncs in one view")
     print(result["table"])
     if args.out:

@@ -20,8 +20,7 @@ import torch
 
 def profile_steps(cfg, scene, warmup: int, steps: int) -> dict:
     """Wall ms per step (synchronised) after `warmup` steps, and the top ops of a torch.profiler trace."""
-    from torch.profiler import ProfilerActivity, profile
-
+    from gridnerf.bench import profile_tables, synchronising_calls
     from gridnerf.train import Trainer
 
     trainer = Trainer(cfg, scene)
@@ -31,24 +30,15 @@ def profile_steps(cfg, scene, warmup: int, steps: int) -> dict:
     trainer.train(steps=warmup + steps)
     trainer._sync()
     ms = 1e3 * (time.perf_counter() - start) / steps
-    syncs = []
-    if trainer.device.type == "cuda":  # count host-device synchronisations inside step() (want: none)
-        import warnings
 
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            torch.cuda.set_sync_debug_mode("warn")
-            for _ in range(20):
-                trainer.step()
-            torch.cuda.set_sync_debug_mode("default")
-        syncs = sorted({str(w.message)[:200] for w in caught})
-    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if trainer.device.type == "cuda" else [])
-    with profile(activities=acts) as prof:
-        trainer.train(steps=trainer.global_step + steps)
-        trainer._sync()
-    sort = "cuda_time_total" if trainer.device.type == "cuda" else "cpu_time_total"
-    table = prof.key_averages().table(sort_by=sort, row_limit=30)
-    cpu_table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25)
+    def twenty_steps():
+        for _ in range(20):
+            trainer.step()
+
+    # host-device synchronisations inside step() (want: none)
+    syncs = sorted({m[:200] for m in synchronising_calls(twenty_steps, trainer.device)})
+    table, cpu_table = profile_tables(lambda: trainer.train(steps=trainer.global_step + steps), trainer.device,
+                                      cpu_rows=25)
     demand = int(trainer.estimator.demand) if trainer.estimator is not None else -1
     return {"ms_per_step": ms, "rays": trainer.budget.rays if trainer.budget else cfg.train.batch_rays,
             "capacity": trainer.estimator.capacity if trainer.estimator is not None else -1,

@@ -31,6 +31,37 @@ def _sync(device):
         torch.cuda.synchronize(device)
 
 
+def synchronising_calls(fn, device: torch.device) -> list[str]:
+    """Run fn() under CUDA's sync debug mode and return the messages of the host-device syncs it reported
+    (nothing to report on the CPU: then fn is not run)."""
+    if device.type != "cuda":
+        return []
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            fn()
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    return [str(w.message) for w in caught]
+
+
+def profile_tables(fn, device: torch.device, rows: int = 30, cpu_rows: int = 20) -> tuple[str, str]:
+    """torch.profiler trace of fn() (device synchronised at its end): the top ops by device time (CPU time
+    on the CPU) and by self CPU time, as printable tables."""
+    from torch.profiler import ProfilerActivity, profile
+
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=acts) as prof:
+        fn()
+        _sync(device)
+    sort = "cuda_time_total" if device.type == "cuda" else "cpu_time_total"
+    ops = prof.key_averages()
+    return ops.table(sort_by=sort, row_limit=rows), ops.table(sort_by="self_cpu_time_total", row_limit=cpu_rows)
+
+
 @torch.no_grad()
 def time_render(trainer, split_name: str = "test", mode: str = "accelerated", max_views: int = 0) -> dict:
     """Render a split with the accelerated path or the dense reference; time it after one warm-up view.
