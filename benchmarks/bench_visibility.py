@@ -108,7 +108,7 @@ def _run_setup(args, dev):
     cams = trainer.scene.test.cameras
     views = [(cams.c2w[i].to(dev), cams.intrinsics[i].to(dev), cams.width, cams.height)
              for i in range(min(args.views, len(cams)))]
-    o, d, _ = trainer.sample_batch(args.rays)
+    o, d = trainer.sample_batch(args.rays)[:2]
     head, source = None, "fresh"
     path = Path(args.run) / "visibility.pt" if args.head == "auto" else (None if args.head == "fresh"
                                                                        else Path(args.head))

@@ -59,6 +59,7 @@ class TrainConfig:
     lr_mlp: float = 2e-3
     lr_decay: float = 0.1            # final lr as a fraction of the initial one (exponential)
     tv_weight: float = 0.0           # total variation of the latent grid (4 random vertices per ray a step)
+    random_background: bool = False  # each training ray over its own random colour (needs alpha; as instant-ngp)
     seed: int = 0
     device: str = "auto"             # auto | cpu | cuda
     tf32: bool = True                # TensorFloat-32 matmuls for the MLPs on CUDA (Ampere and newer)

@@ -64,6 +64,12 @@ class Trainer:
         self.background = self.scene.background.to(self.device).float()
         train = self.scene.train
         self.images = train.images.to(self.device)
+        self.alpha = None  # [N, H, W] coverage, kept only to train over random backgrounds
+        if cfg.train.random_background:
+            if train.alpha is None:
+                raise GridNerfError("train.random_background needs training images with an alpha channel "
+                                    f"(RGBA); those of {self.scene.name!r} have none")
+            self.alpha = train.alpha.to(self.device)
         self.c2w = train.cameras.c2w.to(self.device)
         self.intrinsics = train.cameras.intrinsics.to(self.device)
         self.width, self.height = train.cameras.width, train.cameras.height
@@ -159,7 +165,9 @@ class Trainer:
                                                    for k, v in old[i + 1].items()}
 
     def sample_batch(self, n_rays: int):
-        """Random training rays across all pixels of all views: origins, dirs [n, 3], target rgb [n, 3]."""
+        """Random training rays across all pixels of all views: origins, dirs [n, 3], target rgb [n, 3] and
+        the background [3] (the scene's) or [n, 3] (train.random_background: a random colour a ray, the
+        target recomposited over it from the image's alpha, so empty space cannot pass for background)."""
         n_img, h, w = self.images.shape[:3]
         flat = torch.randint(0, n_img * h * w, (n_rays,), device=self.device, generator=self.generator)
         img = flat // (h * w)
@@ -168,7 +176,12 @@ class Trainer:
         u = col.float() + 0.5
         v = row.float() + 0.5
         o, d = pixel_rays(self.c2w[img], self.intrinsics[img], u, v)
-        return o, d, self.images[img, row, col]
+        target = self.images[img, row, col]
+        if self.alpha is None:
+            return o, d, target, self.background
+        background = torch.rand(n_rays, 3, device=self.device, generator=self.generator)
+        clear = (1.0 - self.alpha[img, row, col])[:, None]
+        return o, d, target + (background - self.background) * clear, background
 
     def step(self) -> torch.Tensor:
         # TF32 matmuls (train.tf32) for the training step only: evaluation and the dense reference keep
@@ -206,8 +219,8 @@ class Trainer:
     def _device_step(self, n_rays: int):
         """The device work of one step, which a CUDA graph can replay: a batch of n_rays rays, render, loss,
         backward, the guarded optimiser step. -> (rays_o, rays_d [n, 3], RenderOutput, loss (detached))."""
-        o, d, target = self.sample_batch(n_rays)
-        out = render_rays(self.field, o, d, self.aabb, self.train_step_size, self.background, self.estimator)
+        o, d, target, background = self.sample_batch(n_rays)
+        out = render_rays(self.field, o, d, self.aabb, self.train_step_size, background, self.estimator)
         loss = torch.mean((out.rgb - target) ** 2)
         if self.cfg.train.tv_weight > 0:
             loss = loss + self.cfg.train.tv_weight * grid_tv(self.field.grid, 4 * n_rays, self.generator)

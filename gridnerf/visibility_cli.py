@@ -55,7 +55,7 @@ def _surface_rays(trainer, n: int):
 
     from .render import render_rays
 
-    o, d, _ = trainer.sample_batch(n)
+    o, d = trainer.sample_batch(n)[:2]
     with torch.no_grad():
         out = render_rays(trainer.field, o, d, trainer.aabb, trainer.eval_step_size, None, trainer.estimator,
                           chunk=trainer.cfg.render.chunk)

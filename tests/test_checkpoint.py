@@ -93,8 +93,8 @@ def test_round_trip_restores_everything(tmp_path, scene):
             assert torch.equal(torch.as_tensor(sa["state"][i][k]), torch.as_tensor(sb["state"][i][k]))
     assert torch.equal(a.generator.get_state(), b.generator.get_state())
     # the next batch of rays is the same
-    oa, da, ta = a.sample_batch(16)
-    ob, db, tb = b.sample_batch(16)
+    oa, da, ta, _ = a.sample_batch(16)
+    ob, db, tb, _ = b.sample_batch(16)
     assert torch.equal(oa, ob) and torch.equal(da, db) and torch.equal(ta, tb)
     if a.estimator is not None:
         for k, v in a.estimator.state_dict().items():

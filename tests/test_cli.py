@@ -374,6 +374,14 @@ def test_bad_dataset_is_refused_before_the_run_exists(case, bad_data, tmp_path):
     assert not out.exists()
 
 
+def test_random_background_without_alpha_is_refused_before_the_run_exists(bad_data, tmp_path):
+    out = tmp_path / "run"  # make_blender writes RGB frames: nothing to recomposite over a random colour
+    result = gridnerf("train", "--config", "tiny", "--data", bad_data, "--out", out, "--steps", "2", "--no-progress",
+                      "--set", "train.random_background=true")
+    assert_error(result, "random_background", "alpha channel")
+    assert not out.exists()
+
+
 @pytest.fixture(scope="module")
 def data_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("blender")

@@ -98,6 +98,9 @@ def test_blender_compositing(tmp_path, background, expected):
     raw = torch.from_numpy(rgba_image(0)[2:, :, :3].astype(np.float32) / 255)
     torch.testing.assert_close(img[2:], raw)  # opaque pixels untouched
     assert scene.background.tolist() == [bg] * 3
+    alpha = scene.train.alpha  # kept for training over random backgrounds
+    assert alpha.shape == (3, H, W) and alpha.dtype == torch.float32
+    assert abs(float(alpha[0, 0, 0]) - 128 / 255) < 1e-6 and float(alpha[0, 0, 1]) == 0.0 and bool((alpha[:, 2:] == 1).all())
 
 
 def test_blender_downscale_area_filter(tmp_path):
@@ -107,6 +110,7 @@ def test_blender_downscale_area_filter(tmp_path):
     assert half.images.shape == (2, H // 2, W // 2, 3)
     blocks = full.images[[0, 2]].reshape(2, H // 2, 2, W // 2, 2, 3).mean((2, 4))
     torch.testing.assert_close(half.images, blocks)
+    torch.testing.assert_close(half.alpha, full.alpha[[0, 2]].reshape(2, H // 2, 2, W // 2, 2).mean((2, 4)))
     # pixel block (0,0) over white: mean of red@128, transparent, and two opaque noise pixels
     expect = (full.images[0, 0, 0] + full.images[0, 0, 1] + full.images[0, 1, 0] + full.images[0, 1, 1]) / 4
     torch.testing.assert_close(half.images[0, 0, 0], expect)
@@ -286,6 +290,10 @@ def test_procedural_scene(small_scene):
     assert 0.0 <= s.train.images.min() and s.train.images.max() <= 1.0
     assert (s.train.images.flatten(1).std(1) > 0.05).all()  # no blank or flat view
     assert (s.train.images[:, 0, 0] > 0.999).all()  # corners see the white background
+    alpha = s.train.alpha  # the reference renderer's opacity
+    assert alpha.shape == (6, 16, 16) and (alpha[:, 0, 0] < 1e-3).all() and float(alpha.max()) > 0.99
+    # over white, (1 - alpha) of every channel is background: what is left is the premultiplied colour >= 0
+    assert float((s.train.images - (1.0 - alpha)[..., None]).min()) > -1e-5
     torch.testing.assert_close(s.aabb, torch.tensor([[-1.0] * 3, [1.0] * 3]))
     cams = s.train.cameras
     o, d = pixel_rays(cams.c2w, cams.intrinsics, cams.intrinsics[:, 2], cams.intrinsics[:, 3])

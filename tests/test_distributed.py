@@ -127,7 +127,8 @@ class UnionTrainer(Trainer):
         for g in self.rank_generators:
             self.generator = g
             parts.append(super().sample_batch(n_rays // WORLD))
-        return tuple(torch.cat(x) for x in zip(*parts))
+        # per-ray tensors are concatenated; the scene background [3] is the same in every part
+        return tuple(torch.cat(x) if x[0].dim() > 1 else x[0] for x in zip(*parts))
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -289,7 +289,7 @@ def test_trainer_step_with_occupancy_has_no_host_sync(tiny_scene):
     assert torch.isfinite(loss) and int(trainer.estimator.n_updates) == 3
     assert trainer.estimator.occupied_fraction() < 1.0
     est = trainer.estimator
-    o, d, _ = trainer.sample_batch(256)
+    o, d = trainer.sample_batch(256)[:2]
     # Everything occupancy adds to a training step, with every host read of a tensor refused:
     with HostSyncGuard():
         est.update(12, trainer.field.density)  # after warm-up: random quarter + occupied cells

@@ -1,4 +1,4 @@
-"""Training-loss terms: the sampled total-variation penalty (train.tv_weight)."""
+"""Training-loss terms: the sampled total-variation penalty (train.tv_weight) and random backgrounds."""
 import torch
 
 from gridnerf.config import Config
@@ -40,3 +40,52 @@ def test_tv_weight_smooths_the_trained_grid():
         trainer.train(steps=40)
         grids[weight] = trainer.field.grid.detach()
     assert full_tv(grids[1.0]) < 0.5 * full_tv(grids[0.0])
+
+
+def tiny_config(**train):
+    cfg = Config()
+    cfg.field.resolution = 20
+    cfg.render.step_divisions = 64
+    cfg.train.batch_rays = 256
+    cfg.train.device = "cpu"
+    cfg.occupancy.enabled = False
+    for k, v in train.items():
+        setattr(cfg.train, k, v)
+    return cfg
+
+
+def test_random_background_recomposites_the_target():
+    """Each ray gets its own colour b; its target becomes image + (b - scene background) (1 - alpha), which is
+    what the RGBA pixel composited over b would have been."""
+    scene = make_procedural_scene("spheres", resolution=16, n_train=6, n_test=1)
+    trainer = Trainer(tiny_config(random_background=True), scene)
+    gen_state = trainer.generator.get_state()
+    o, d, target, background = trainer.sample_batch(512)
+    assert background.shape == (512, 3) and 0 <= float(background.min()) and float(background.max()) <= 1
+    assert float(background.std(0).min()) > 0.2  # a colour per ray, not one per batch
+    trainer.generator.set_state(gen_state)  # replay the draw to find the pixels
+    n_img, h, w = scene.train.images.shape[:3]
+    flat = torch.randint(0, n_img * h * w, (512,), generator=trainer.generator)
+    img, row, col = flat // (h * w), (flat % (h * w)) // w, flat % w
+    alpha = scene.train.alpha[img, row, col][:, None]
+    premultiplied = scene.train.images[img, row, col] - (1.0 - alpha)  # the white background taken out
+    torch.testing.assert_close(target, premultiplied + background * (1.0 - alpha))
+    assert float(alpha.min()) < 0.01 and float(alpha.max()) > 0.99  # both sky and object pixels drawn
+
+    plain = Trainer(tiny_config(), scene)
+    o2, d2, target2, background2 = plain.sample_batch(512)
+    assert background2.shape == (3,) and torch.equal(target2, scene.train.images[img, row, col])
+
+
+def test_random_background_trains_and_needs_alpha():
+    scene = make_procedural_scene("spheres", resolution=16, n_train=6, n_test=2)
+    trainer = Trainer(tiny_config(random_background=True, steps=400), scene)
+    trainer.train()
+    assert trainer.evaluate(with_ssim=False).psnr > 21.0  # over the white background: 22.7 dB (18.7 without)
+    scene.train.alpha = None
+    import pytest
+
+    from gridnerf.errors import GridNerfError
+
+    with pytest.raises(GridNerfError, match="random_background needs training images with an alpha"):
+        Trainer(tiny_config(random_background=True), scene)

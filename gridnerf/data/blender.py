@@ -110,8 +110,9 @@ def decode_image(path: Path, where: str) -> np.ndarray:
     return img
 
 
-def read_image(path: Path, background: torch.Tensor, where: str) -> np.ndarray:
-    """[H, W, 3] float32 in [0, 1]; an alpha channel is composited over background (straight alpha)."""
+def read_image(path: Path, background: torch.Tensor, where: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """-> (rgb [H, W, 3], alpha [H, W, 1] or None) float32 in [0, 1]; an alpha channel is composited over
+    background (straight alpha)."""
     img = decode_image(path, where)
     if not np.isfinite(img).all():  # float formats: must be finite, clipped to [0, 1]
         raise data_error(path, f"image has non-finite pixel values ({where})")
@@ -120,7 +121,7 @@ def read_image(path: Path, background: torch.Tensor, where: str) -> np.ndarray:
     rgb = img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, -1)
     if alpha is not None:
         rgb = rgb * alpha + background.numpy() * (1.0 - alpha)
-    return rgb
+    return rgb, alpha
 
 
 def area_downscale(img: np.ndarray, factor: int) -> np.ndarray:
@@ -203,15 +204,16 @@ def _load_split(root: Path, split: str, bg: torch.Tensor, downscale: int, max_im
     if angle >= math.pi:
         raise data_error(path, f"'camera_angle_x' must be below pi radians, not {angle}")
     frames = frames_of(meta, path)
-    images, c2ws, names, first = [], [], [], None
+    images, alphas, c2ws, names, first = [], [], [], [], None
     for i in evenly_spaced(len(frames), max_images):
         where = f"frame {i}"
         fp = require(frames[i], "file_path", path, where)
         c2ws.append(parse_c2w(require(frames[i], "transform_matrix", path, where), path, where))
         img_path = resolve_image(root, fp, path, where)
-        img = read_image(img_path, bg, f"{where} of {path.name}")
+        img, alpha = read_image(img_path, bg, f"{where} of {path.name}")
         first = check_size(img, img_path, first, split)
         images.append(area_downscale(img, downscale))
+        alphas.append(None if alpha is None else area_downscale(alpha, downscale)[..., 0])
         names.append(fp)
     w, h = first[:2]
     focal = 0.5 * w / math.tan(0.5 * angle)
@@ -220,7 +222,9 @@ def _load_split(root: Path, split: str, bg: torch.Tensor, downscale: int, max_im
         raise data_error(first[2], f"downscale {downscale} leaves no pixels of a {w}x{h} image")
     intr = torch.tensor([focal, focal, 0.5 * w, 0.5 * h], dtype=torch.float32) / downscale
     cams = Cameras(torch.stack(c2ws), intr.repeat(len(images), 1), wd, hd)
-    return Split(torch.from_numpy(np.stack(images)), cams, names)
+    # alpha only where every frame had one: a mixed split trains over its own background
+    alpha = torch.from_numpy(np.stack(alphas)) if all(a is not None for a in alphas) else None
+    return Split(torch.from_numpy(np.stack(images)), cams, names, alpha)
 
 
 def load_blender(root, *, background: str = "white", downscale: int = 1, max_images: int | None = None,

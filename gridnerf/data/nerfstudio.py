@@ -149,7 +149,7 @@ def load_nerfstudio(source, *, background: str = "white", downscale: int = 1, ma
         if not idx:
             raise data_error(path, f"split {split!r} is empty")
         idx = [idx[j] for j in evenly_spaced(len(idx), max_images)]
-        images, c2ws, intr, first = [], [], [], None
+        images, alphas, c2ws, intr, first = [], [], [], [], None
         for i in idx:
             f, at = frames[i], where[i]
             _check_lens(f, meta, path, at)
@@ -157,16 +157,18 @@ def load_nerfstudio(source, *, background: str = "white", downscale: int = 1, ma
             if transform is not None:
                 c2w[:3, 3] = c2w[:3, 3] * transform[0] + transform[1]
             img_path = resolve_image(root, f["file_path"], path, at)
-            img = read_image(img_path, bg, f"{at} of {path.name}")
+            img, alpha = read_image(img_path, bg, f"{at} of {path.name}")
             first = check_size(img, img_path, first, split)
             intr.append(_intrinsics(f, meta, img.shape[1], img.shape[0], path, img_path, at))
             images.append(area_downscale(img, downscale))
+            alphas.append(None if alpha is None else area_downscale(alpha, downscale)[..., 0])
             c2ws.append(c2w)
         if images[0].shape[0] == 0 or images[0].shape[1] == 0:
             raise data_error(first[2], f"downscale {downscale} leaves no pixels of a {first[0]}x{first[1]} image")
         cams = Cameras(torch.stack(c2ws), torch.tensor(intr, dtype=torch.float32) / downscale,
                        images[0].shape[1], images[0].shape[0])
-        return Split(torch.from_numpy(np.stack(images)), cams, [keys[i] for i in idx])
+        alpha = torch.from_numpy(np.stack(alphas)) if all(a is not None for a in alphas) else None
+        return Split(torch.from_numpy(np.stack(images)), cams, [keys[i] for i in idx], alpha)
 
     splits = _split_indices(meta, keys, root, path, test_every)
     a = positive_number(meta.get("aabb_scale", 1), "aabb_scale", path)

@@ -153,13 +153,16 @@ def make_procedural_scene(name: str = "spheres", resolution: int = 64, n_train: 
         near, far = ray_aabb_intersect(o, d, render_box)
         hit = far > near  # rays missing the objects' box see the background only
         rgb = bg.to(device).repeat(o.shape[0], 1)
+        alpha = torch.zeros(o.shape[0], device=device)
         with torch.no_grad():
             if hit.any():
                 from ..reference import render_rays_dense  # the oracle sits above data/: import late
 
-                rgb[hit] = render_rays_dense(field, o[hit], d[hit], render_box, step, bg.to(device), chunk=2048).rgb
+                out = render_rays_dense(field, o[hit], d[hit], render_box, step, bg.to(device), chunk=2048)
+                rgb[hit], alpha[hit] = out.rgb, out.opacity
         images = rgb.clamp(0.0, 1.0).reshape(n, resolution, resolution, 3)
-        return Split(images, Cameras(c2w, intr, resolution, resolution), [f"{prefix}_{k:03d}" for k in range(n)])
+        return Split(images, Cameras(c2w, intr, resolution, resolution), [f"{prefix}_{k:03d}" for k in range(n)],
+                     alpha.clamp(0.0, 1.0).reshape(n, resolution, resolution))
 
     return SceneData(name=name, train=split(n_train, phase, "train"), test=split(n_test, phase + 0.5 * _GOLDEN, "test"),
                      aabb=torch.tensor([[-1.0] * 3, [1.0] * 3], device=device), background=bg.to(device))

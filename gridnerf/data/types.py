@@ -26,11 +26,13 @@ class Cameras:
 @dataclass
 class Split:
     """Images of one split with their cameras; images [N, H, W, 3] float32 in [0, 1], already
-    composited over the scene background."""
+    composited over the scene background; alpha [N, H, W] float32 their coverage where the source had
+    one (RGBA photographs, rendered scenes), else None. Training over random backgrounds needs it."""
 
     images: torch.Tensor
     cameras: Cameras
     names: list[str] = field(default_factory=list)
+    alpha: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.images.shape[0]

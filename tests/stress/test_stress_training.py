@@ -155,10 +155,10 @@ def test_persistent_non_finite_loss_stops_the_run(tmp_path, monkeypatch):
     orig = Trainer.sample_batch
 
     def sample_batch(self, n_rays):
-        o, d, target = orig(self, n_rays)
+        o, d, target, background = orig(self, n_rays)
         if self.global_step >= start:
             target = torch.full_like(target, float("nan"))
-        return o, d, target
+        return o, d, target, background
 
     monkeypatch.setattr(Trainer, "sample_batch", sample_batch)
     run = tmp_path / "run"
