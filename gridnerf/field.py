@@ -24,7 +24,9 @@ class VoxelField(nn.Module):
     """Latent grid [X, Y, Z, F] over `aabb`, decoded into density (softplus with a shift, stable for
     any input) and view-dependent colour (MLP on geometry features + spherical harmonics of d).
 
-    query(x [N,3], d [N,3]) -> (sigma [N], rgb [N,3]); density(x) -> sigma [N].
+    query(x [N,3], d [N,3]) -> (sigma [N], rgb [N,3]); density(x) -> sigma [N]. query is decode then
+    color: decode(x) -> (sigma [N], geometry features [N, geo_feat_dim]), color(geo, d) -> rgb [N, 3], so a
+    renderer that already decoded a sample's density (early termination) pays only for its colour.
     """
 
     def __init__(self, aabb: torch.Tensor, resolution=128, feat_dim: int = 16, hidden: int = 64,
@@ -79,12 +81,17 @@ class VoxelField(nn.Module):
     def density(self, x: torch.Tensor) -> torch.Tensor:
         return self._decode_density(self.features(x).to(self.grid.dtype))[0]
 
+    def decode(self, x: torch.Tensor):
+        """x [N, 3] -> (sigma [N], geometry features [N, geo_feat_dim]) in the grid's dtype."""
+        return self._decode_density(self.features(x.to(self.grid.dtype)))
+
+    def color(self, geo: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """Geometry features [N, G] from decode() and unit view directions [N, 3] -> rgb [N, 3]."""
+        return torch.sigmoid(self.color_net(torch.cat([geo, sh_encode(d.to(geo.dtype), self.sh_degree)], -1)))
+
     def query(self, x: torch.Tensor, d: torch.Tensor):
-        in_dtype = x.dtype
-        x = x.to(self.grid.dtype)
-        sigma, geo = self._decode_density(self.features(x))
-        rgb = torch.sigmoid(self.color_net(torch.cat([geo, sh_encode(d.to(geo.dtype), self.sh_degree)], -1)))
-        return sigma.to(in_dtype), rgb.to(in_dtype)
+        sigma, geo = self.decode(x)
+        return sigma.to(x.dtype), self.color(geo, d).to(x.dtype)
 
     @torch.no_grad()
     def upsample(self, resolution) -> None:

@@ -360,20 +360,36 @@ class OccupancyGrid(nn.Module):
         untruncated count (device). Without grad (rendering): exact size, and the samples behind
         transmittance < early_stop_eps (field.density evaluated on every marched sample) are dropped.
         """
-        aabb = self.aabb.to(rays_o)
         if torch.is_grad_enabled():
-            ray_idx, t0, t1, self.demand = march(rays_o, rays_d, aabb, self.bitfield, self.levels, step,
-                                                 self.capacity)
+            ray_idx, t0, t1, self.demand = march(rays_o, rays_d, self.aabb.to(rays_o), self.bitfield, self.levels,
+                                                 step, self.capacity)
             return ray_idx, t0, t1
-        ray_idx, t0, t1, _ = march(rays_o, rays_d, aabb, self.bitfield, self.levels, step)
+        return self._render_samples(field, rays_o, rays_d, step, decode=False)[:3]
+
+    def sample_decoded(self, field, rays_o: torch.Tensor, rays_d: torch.Tensor, step: float):
+        """Rendering only (no grad): sample()'s exact samples plus the field's decoding of them,
+        -> (ray_indices [S] int32, t_start [S], t_end [S], sigma [S], geometry features [S, G]) from
+        field.decode(x). Early termination decodes every marched sample anyway, so the renderer then needs
+        only field.color() on the kept ones instead of a second density pass."""
+        return self._render_samples(field, rays_o, rays_d, step, decode=True)
+
+    def _render_samples(self, field, rays_o: torch.Tensor, rays_d: torch.Tensor, step: float, decode: bool):
+        ray_idx, t0, t1, _ = march(rays_o, rays_d, self.aabb.to(rays_o), self.bitfield, self.levels, step)
         marched = t0.shape[0]
-        if self.early_stop_eps > 0 and marched:
+        sigma = geo = None
+        if decode or (self.early_stop_eps > 0 and marched):
             mid = 0.5 * (t0 + t1)
             idx = ray_idx.long()
-            sigma = field.density(rays_o[idx] + mid[:, None] * rays_d[idx]).to(t0.dtype)
-            keep = transmittance_before(sigma, t0, t1, ray_idx, rays_o.shape[0]) >= self.early_stop_eps
-            kept = keep.nonzero().squeeze(1)  # one host sync for the three gathers (a mask index syncs each)
-            ray_idx, t0, t1 = ray_idx[kept], t0[kept], t1[kept]
+            x = rays_o[idx] + mid[:, None] * rays_d[idx]
+            if decode:
+                sigma, geo = field.decode(x)
+            else:
+                sigma = field.density(x)
+            if self.early_stop_eps > 0 and marched:
+                keep = transmittance_before(sigma.to(t0.dtype), t0, t1, ray_idx, rays_o.shape[0]) >= self.early_stop_eps
+                kept = keep.nonzero().squeeze(1)  # one host sync for the gathers (a mask index syncs each)
+                ray_idx, t0, t1, sigma = ray_idx[kept], t0[kept], t1[kept], sigma[kept]
+                geo = geo[kept] if decode else None
         if self._stats is not None:
             near, far = ray_aabb_intersect(rays_o, rays_d, self.scene_aabb.to(rays_o))
             box = torch.where(far > near, torch.ceil(far / step - 0.5) - torch.ceil(near / step - 0.5), 0.0).sum()
@@ -381,7 +397,7 @@ class OccupancyGrid(nn.Module):
             self._stats["box_samples"] = self._stats["box_samples"] + box  # a device sum: read in sample_stats()
             self._stats["marched_samples"] += marched
             self._stats["rendered_samples"] += t0.shape[0]
-        return ray_idx, t0, t1
+        return ray_idx, t0, t1, sigma, geo
 
     def reset_stats(self, enabled: bool = True) -> None:
         """Start (or restart) counting the rendering samples; enabled=False stops. Counting is off until

@@ -16,7 +16,8 @@ def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.T
     With `estimator=None` every ray is marched uniformly across the box at `step` (the same samples as
     the dense reference); an estimator (gridnerf.occupancy.OccupancyGrid) supplies a subset of them instead:
     `estimator.sample(field, rays_o, rays_d, step)` -> packed (ray_indices, t_start, t_end) sorted by ray,
-    possibly padded with samples of a dummy ray index R.
+    possibly padded with samples of a dummy ray index R. Without grad, a field with decode/color and an
+    estimator with sample_decoded reuse the early-termination pass's density and decode only the colour.
     `chunk` splits large batches (evaluation); training passes None.
     """
     rays_d = unit_directions(rays_d)
@@ -27,10 +28,17 @@ def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.T
             render_rays(field, rays_o[s:s + chunk], rays_d[s:s + chunk], aabb, step, bg, estimator)
             for s, bg in zip(range(0, rays_o.shape[0], chunk), bgs)])
     n = rays_o.shape[0]
-    rays_o, rays_d, idx, t0, t1 = packed_samples(field, rays_o, rays_d, aabb, step, estimator)
-    mid = 0.5 * (t0 + t1)
-    x = rays_o[idx] + mid[:, None] * rays_d[idx]
-    sigma, rgb = field.query(x, rays_d[idx])
+    if estimator is not None and not torch.is_grad_enabled() and hasattr(field, "decode") \
+            and hasattr(estimator, "sample_decoded"):
+        # rendering: the early-termination pass has decoded the density of every kept sample already
+        idx, t0, t1, sigma, geo = estimator.sample_decoded(field, rays_o, rays_d, step)
+        idx = idx.long()
+        sigma, rgb = sigma.to(rays_o.dtype), field.color(geo, rays_d[idx]).to(rays_o.dtype)
+    else:
+        rays_o, rays_d, idx, t0, t1 = packed_samples(field, rays_o, rays_d, aabb, step, estimator)
+        mid = 0.5 * (t0 + t1)
+        x = rays_o[idx] + mid[:, None] * rays_d[idx]
+        sigma, rgb = field.query(x, rays_d[idx])
     out_rgb, opacity, depth = composite(sigma, rgb, t0, t1, idx, n, background)
     live = (t1 > t0).to(rays_o.dtype)
     spr = torch.zeros(rays_o.shape[0], dtype=rays_o.dtype, device=rays_o.device).index_add(0, idx, live)

@@ -277,6 +277,41 @@ def test_degenerate_rays_render_like_the_reference(device, eps):
         assert fast.samples_per_ray.sum() < ref.samples_per_ray.sum()
 
 
+class QueryOnly:
+    """A field seen through query/density alone (no decode/color): the two-pass rendering path."""
+
+    def __init__(self, field):
+        self.query, self.density = field.query, field.density
+
+
+@pytest.mark.parametrize("eps", [0.0, 1e-4])
+def test_rendering_reuses_the_early_termination_density(device, eps):
+    """Without grad, render_rays decodes each marched sample once (sigma and geometry features, for the
+    early-termination test) and then runs only the colour net on the kept ones; the image equals the
+    two-pass path that re-queries the kept samples."""
+    field = small_field(device, seed=5)
+    grid = OccupancyGrid(AABB, resolution=(7, 5, 6), levels=3, early_stop_eps=eps).to(device)
+    o, d = random_rays(300, torch.Generator().manual_seed(8), AABB)
+    o, d = o.to(device), d.to(device)
+    bg = torch.tensor([0.2, 0.5, 0.9], device=device)
+    sizes = {"decode": [], "color": []}
+    for name in sizes:
+        def counting(*args, fn=getattr(field, name), name=name):
+            sizes[name].append(args[0].shape[0])
+            return fn(*args)
+        setattr(field, name, counting)
+    with torch.no_grad():
+        fast = render_rays(field, o, d, AABB.to(device), 0.02, bg, estimator=grid)
+        two_pass = render_rays(QueryOnly(field), o, d, AABB.to(device), 0.02, bg, estimator=grid)
+    kept = int(fast.samples_per_ray.sum())
+    assert len(sizes["decode"]) == 2 and sizes["color"][0] == kept  # (the second decode is two_pass's query)
+    if eps > 0:
+        assert sizes["decode"][0] > kept  # marched samples, some terminated early
+    for name in ("rgb", "opacity", "depth", "samples_per_ray"):
+        torch.testing.assert_close(getattr(fast, name), getattr(two_pass, name), atol=1e-6, rtol=0)
+    assert (fast.opacity > 0.5).any()
+
+
 def test_training_buffer_renders_like_exact_samples(device):
     """With grad enabled the estimator fills a fixed buffer (dummy-ray padding); results and gradients
     equal the exact-size path, and the padding receives zero gradient."""
