@@ -4,7 +4,8 @@
 # `gridnerf distill` and the benchmark again (issue 7). PARTS picks (default "bench tests nerv"), so the
 # burst can be split over two calls; each part has its own time limit, so a cut-off call still returns
 # what ran. BENCH_ARGS adds arguments to the bench (e.g. "--set train.cuda_graph=true"). Two more parts on
-# request: "graph" (time-to-PSNR at 30/60 s and a step profile, eager against train.cuda_graph=true) and
+# request: "graph" (time-to-PSNR at 30/60 s and a step profile, eager against train.cuda_graph=true, or the
+# space-separated NAME:K=V;K=V variants of SWEEP_VARIANTS; PROFILE_STEPS=0 skips the profile) and
 # "profile" (benchmarks/profile_render.py on the nerv part's run, or on PROFILE_RUN).
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
@@ -31,8 +32,12 @@ if [[ " $PARTS " == *" nerv "* ]]; then
     --pairs 1000000 --out $OUT/visibility_distill.json 2>&1 | tail -3"
 fi
 if [[ " $PARTS " == *" graph "* ]]; then
+  variants=()
+  set -f  # no globbing of list values such as field.upsample_steps=[1350,2700]
+  for v in ${SWEEP_VARIANTS:-eager: graph:train.cuda_graph=true}; do variants+=(--variant "$v"); done
+  set +f
   timeout "${GRAPH_S:-240}" python3 -P benchmarks/sweep.py --data /tmp/lego_400 --config lego --budgets 30,60 \
-    --eval-views 10 --profile 20 --variant eager: --variant graph:train.cuda_graph=true --out "$OUT/graph_sweep.json" \
+    --eval-views 10 --profile "${PROFILE_STEPS:-20}" "${variants[@]}" --out "$OUT/graph_sweep.json" \
     2>&1 | grep -v Warning | grep "^\[" | cut -c1-400
 fi
 if [[ " $PARTS " == *" profile "* ]]; then
