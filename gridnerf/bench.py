@@ -109,6 +109,24 @@ def time_render(trainer, split_name: str = "test", mode: str = "accelerated", ma
     return result
 
 
+@torch.no_grad()
+def write_comparisons(trainer, out: Path, views: int = 2, split_name: str = "test") -> list[Path]:
+    """out/compare_NNN.png for the first `views` views: ground truth | accelerated render | 4x absolute
+    error, side by side ([H, 3W, 3] 8-bit), to see what the PSNR misses (blur, floaters, colour)."""
+    import imageio.v3 as iio
+
+    split = getattr(trainer.scene, split_name)
+    paths = []
+    for i in range(min(views, len(split))):
+        img, _ = trainer.render_view(split, i)
+        gt = split.images[i].to(img.device)
+        row = torch.cat([gt, img.clamp(0, 1), (4 * (img - gt).abs()).clamp(0, 1)], 1)
+        path = out / f"compare_{i:03d}.png"
+        iio.imwrite(path, (row * 255 + 0.5).to(torch.uint8).cpu().numpy())
+        paths.append(path)
+    return paths
+
+
 def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress=None) -> dict:
     """Train one run and evaluate test PSNR when its training clock reaches each budget (seconds)."""
     from .train import Trainer
@@ -173,9 +191,10 @@ def _train_curve(name, cfg, scene, budgets, eval_views, bench, save, log):
 
 
 def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, render_views: int,
-              eval_views: int, trainer=None, log=print, dense_views: int | None = None) -> dict:
+              eval_views: int, trainer=None, log=print, dense_views: int | None = None,
+              compare_views: int = 2) -> dict:
     """The whole benchmark; writes out/bench.json (after every stage, so a cut-off run keeps what it
-    measured) and out/bench.png, and returns the dict."""
+    measured), out/bench.png and out/compare_NNN.png (write_comparisons), and returns the dict."""
     out.mkdir(parents=True, exist_ok=True)
     bench = {"date": time.strftime("%Y-%m-%d %H:%M"), "scene": scene.name}
 
@@ -194,6 +213,7 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
     bench["train_seconds"] = trainer.train_seconds
     log("bench: rendering test views (accelerated)")
     bench["accelerated"] = time_render(trainer, "test", "accelerated", render_views)
+    write_comparisons(trainer, out, compare_views)
     save()
     if trainer.estimator is not None and hasattr(trainer.estimator, "occupied_fraction"):
         bench["occupied_fraction"] = float(trainer.estimator.occupied_fraction())
@@ -231,6 +251,8 @@ def register(subparsers) -> None:
     p.add_argument("--eval-views", type=int, default=0, help="test views for time-to-PSNR points (0 = all)")
     p.add_argument("--dense-views", type=int, default=None,
                    help="test views for the (slow) dense reference (default: --render-views)")
+    p.add_argument("--compare-views", type=int, default=2,
+                   help="test views written as ground truth | render | 4x error PNGs (default 2)")
     p.add_argument("--out", required=True, metavar="DIR", help="where bench.json and bench.png go")
     p.set_defaults(func=cmd_bench)
 
@@ -261,7 +283,7 @@ def cmd_bench(args) -> int:
         scene = scene_from_config(cfg, resolve_device(cfg.train.device))
         trainer = None
     bench = run_bench(cfg, scene, out, budgets, args.compare_dense, args.render_views, args.eval_views, trainer,
-                      dense_views=args.dense_views)
+                      dense_views=args.dense_views, compare_views=args.compare_views)
     acc = bench["accelerated"]
     print(f"bench ({bench['card']}): accelerated {acc['psnr']:.2f} dB, {acc['ms_per_view']:.1f} ms/view, "
           f"{acc['samples_per_ray']:.1f} samples/ray", end="")

@@ -27,6 +27,10 @@ def test_bench_compare_dense_writes_the_contract(tmp_path):
         assert [p["budget"] for p in curve] == [1.0, 2.0]
         assert all(p["seconds"] <= p["budget"] + 1.0 and p["steps"] > 0 for p in curve)
     assert (out / "bench.png").stat().st_size > 1000
+    import imageio.v3 as iio
+
+    compare = iio.imread(out / "compare_000.png")  # ground truth | render | error, two views by default
+    assert compare.shape == (32, 96, 3) and compare[:, :24].std() > 5 and (out / "compare_001.png").exists()
     assert "speedup" in stdout
 
 
