@@ -77,6 +77,9 @@ class _DensityOnly:
         sigma = self.field.density(x)
         return sigma, sigma.new_zeros(sigma.shape[0], 3)
 
+    def color(self, geo, d):  # render_rays' decoded path (a VoxelField): no colour MLP either
+        return geo.new_zeros(geo.shape[0], 3)
+
 
 def field_march(field, aabb, step, estimator, chunk):
     """A visibility function (x, w) -> (V, D) that marches the field itself from x along w (its density at
