@@ -33,6 +33,7 @@ class FieldConfig:
 class RenderConfig:
     step_divisions: int = 1024       # marching step = sqrt(3) * box / step_divisions
     train_step_divisions: int = 0    # 0 = same as step_divisions; coarser steps train faster
+    train_jitter: bool = False       # training rays start a random fraction of a step back (stratified samples)
     early_stop_eps: float = 1e-4     # stop a ray once transmittance falls below this
     chunk: int = 1 << 15             # rays per chunk at evaluation
 

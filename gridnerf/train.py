@@ -220,6 +220,12 @@ class Trainer:
         """The device work of one step, which a CUDA graph can replay: a batch of n_rays rays, render, loss,
         backward, the guarded optimiser step. -> (rays_o, rays_d [n, 3], RenderOutput, loss (detached))."""
         o, d, target, background = self.sample_batch(n_rays)
+        if self.cfg.render.train_jitter:
+            # Samples lie at whole steps from the origin: moving it back by a random fraction of a step
+            # (per ray, along the unit direction) shifts them in space, so the field never fits one fixed
+            # set of sample positions (the stratified sampling of nerfacc and instant-ngp).
+            u = torch.rand(n_rays, 1, device=self.device, generator=self.generator, dtype=o.dtype)
+            o = o - (u * self.train_step_size) * d
         out = render_rays(self.field, o, d, self.aabb, self.train_step_size, background, self.estimator)
         loss = torch.mean((out.rgb - target) ** 2)
         if self.cfg.train.tv_weight > 0:

@@ -89,3 +89,22 @@ def test_random_background_trains_and_needs_alpha():
 
     with pytest.raises(GridNerfError, match="random_background needs training images with an alpha"):
         Trainer(tiny_config(random_background=True), scene)
+
+
+def test_train_jitter_moves_each_origin_back_by_a_fraction_of_a_step():
+    """render.train_jitter: a step's rays are the sampled ones with origins moved back along the (unit)
+    direction by u * step, u uniform in [0, 1) per ray; the renderer's samples then start off the grid of
+    whole steps from the camera."""
+    scene = make_procedural_scene("spheres", resolution=16, n_train=6, n_test=1)
+    cfg = tiny_config()
+    cfg.render.train_jitter = True
+    trainer = Trainer(cfg, scene)
+    state = trainer.generator.get_state()
+    o0, d0 = trainer.sample_batch(400)[:2]
+    trainer.generator.set_state(state)
+    o, d, out, loss = trainer._device_step(400)
+    torch.testing.assert_close(d, d0)
+    back = ((o0 - o) * d0).sum(-1) / trainer.train_step_size  # in steps
+    torch.testing.assert_close(o, o0 - back[:, None] * trainer.train_step_size * d0, atol=1e-6, rtol=0)
+    assert 0 <= float(back.min()) and float(back.max()) < 1 and float(back.std()) > 0.2
+    assert torch.isfinite(loss)
