@@ -6,7 +6,8 @@
 # what ran. BENCH_ARGS adds arguments to the bench (e.g. "--set train.cuda_graph=true"). Two more parts on
 # request: "graph" (time-to-PSNR at 30/60 s and a step profile, eager against train.cuda_graph=true, or the
 # space-separated NAME:K=V;K=V variants of SWEEP_VARIANTS; PROFILE_STEPS=0 skips the profile) and
-# "profile" (benchmarks/profile_render.py on the nerv part's run, or on PROFILE_RUN).
+# "profile" (benchmarks/profile_render.py on the nerv part's run, or on PROFILE_RUN), "render" (`gridnerf
+# bench --run` on that run: accelerated against dense rendering, no training). PACK=1 tars $OUT into one file.
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
 OUT=${OUT:-/tmp/out}
@@ -40,7 +41,14 @@ if [[ " $PARTS " == *" graph "* ]]; then
     --eval-views 10 --profile "${PROFILE_STEPS:-20}" "${variants[@]}" --out "$OUT/graph_sweep.json" \
     2>&1 | grep -v Warning | grep "^\[" | cut -c1-400
 fi
+if [[ " $PARTS " == *" render "* ]]; then  # accelerated vs dense rendering of the nerv part's run (no training)
+  timeout "${RENDER_S:-90}" python3 -P -m gridnerf bench --run "${PROFILE_RUN:-/tmp/run_vis}" --compare-dense \
+    --render-views 10 --dense-views "${DENSE_VIEWS:-4}" --compare-views 2 --budgets 1 --out "$OUT/render" 2>&1 | tail -3
+fi
 if [[ " $PARTS " == *" profile "* ]]; then
   timeout "${PROFILE_S:-60}" python3 -P benchmarks/profile_render.py --run "${PROFILE_RUN:-/tmp/run_vis}" --views 3 \
     --out "$OUT/render_profile.json" 2>&1 | head -30
+fi
+if [ -n "${PACK:-}" ]; then  # one archive: a call brings back at most 8 files
+  tar czf /tmp/gpu_out.tgz -C "$OUT" . && find "$OUT" -mindepth 1 -delete && mv /tmp/gpu_out.tgz "$OUT/"
 fi
