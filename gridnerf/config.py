@@ -27,6 +27,7 @@ class FieldConfig:
     sh_degree: int = 3
     density_shift: float = -4.0
     init_scale: float = 0.1
+    fit_box: bool = False            # move the grid onto the occupancy grid's tightened box (occupancy.tighten_box)
 
 
 @dataclass
@@ -48,6 +49,7 @@ class OccupancyConfig:
     decay: float = 0.95
     threshold: float = 0.01          # on sigma * step (opacity-like), capped by the mean
     tighten_box: bool = False
+    tighten_step: int = 0            # tighten at the first update past warm-up and this step
     max_samples: int = 1 << 18       # device-side sample budget per training batch
 
 

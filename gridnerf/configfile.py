@@ -388,6 +388,7 @@ RULES: dict[str, tuple] = {
     "occupancy.levels": (_ge1, ">= 1"),
     "occupancy.update_every": (_ge1, ">= 1"),
     "occupancy.warmup_steps": (_ge0, ">= 0"),
+    "occupancy.tighten_step": (_ge0, ">= 0"),
     "occupancy.decay": (_unit_open_closed, "in (0, 1]"),
     "occupancy.threshold": (_ge0, ">= 0"),
     "occupancy.max_samples": (_ge1, ">= 1"),
@@ -423,6 +424,9 @@ def validate(cfg: Config, where: str = "") -> None:
             if rule is not None and not rule[0](v):
                 raise ConfigError(f"{prefix}'{key}' must be {rule[1]}, not {v!r}")
     fc = cfg.field
+    if fc.fit_box and not (cfg.occupancy.enabled and cfg.occupancy.tighten_box):
+        raise ConfigError(f"{prefix}'field.fit_box' needs 'occupancy.enabled' and 'occupancy.tighten_box' "
+                          "(the grid moves onto the tightened occupancy box)")
     if fc.initial_resolution and fc.initial_resolution > fc.resolution:
         raise ConfigError(f"{prefix}'field.initial_resolution' ({fc.initial_resolution}) must not exceed "
                           f"'field.resolution' ({fc.resolution})")

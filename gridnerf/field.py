@@ -34,6 +34,10 @@ class VoxelField(nn.Module):
                  init_scale: float = 0.1):
         super().__init__()
         self.register_buffer("aabb", aabb.detach().clone().float())
+        # [1] bool: the grid was fitted to a box inside the scene's (fit_box), so density is 0 outside it
+        self.register_buffer("_fitted", torch.zeros(1, dtype=torch.bool))
+        self.fitted = False  # host copy of _fitted (read in every query; no device read)
+        self._extent = None  # host box extents [3] of a fitted grid, for shape_for()
         self.sh_degree = sh_degree
         self.density_shift = density_shift
         res = _as_res(resolution)
@@ -55,8 +59,12 @@ class VoxelField(nn.Module):
         self.register_buffer("_voxel_scale", (res - 1) / (self.aabb[1] - self.aabb[0]).double(), persistent=False)
         self._scale_key = (self.resolution, self.grid.device)
 
-    def _load_from_state_dict(self, *args, **kwargs):
-        super()._load_from_state_dict(*args, **kwargs)
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        if prefix + "_fitted" not in state_dict:  # a checkpoint from before fit_box: an unfitted grid
+            state_dict[prefix + "_fitted"] = torch.zeros(1, dtype=torch.bool)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self.fitted = bool(self._fitted)
+        self._extent = (self.aabb[1] - self.aabb[0]).tolist() if self.fitted else None
         self._set_voxel_scale()  # the box or the grid may have changed
 
     def _scale(self) -> torch.Tensor:
@@ -69,9 +77,12 @@ class VoxelField(nn.Module):
         """World points [N, 3] -> voxel coordinates [N, 3] (0 .. res-1 across the box)."""
         return (x - self.aabb[0].to(x)) * self._scale().to(x)
 
-    def _decode_density(self, feats: torch.Tensor):
+    def _decode_density(self, feats: torch.Tensor, x: torch.Tensor):
         h = self.density_net(feats)
         sigma = F.softplus(h[:, 0] + self.density_shift)
+        if self.fitted:  # the grid covers only the occupied box (fit_box): nothing lies outside it
+            inside = ((x >= self.aabb[0].to(x)) & (x <= self.aabb[1].to(x))).all(-1)
+            sigma = torch.where(inside, sigma, torch.zeros_like(sigma))
         return sigma, h[:, 1:]
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
@@ -79,11 +90,12 @@ class VoxelField(nn.Module):
         return ops.trilinear(grid, self.to_voxel(x).contiguous())
 
     def density(self, x: torch.Tensor) -> torch.Tensor:
-        return self._decode_density(self.features(x).to(self.grid.dtype))[0]
+        return self._decode_density(self.features(x).to(self.grid.dtype), x)[0]
 
     def decode(self, x: torch.Tensor):
         """x [N, 3] -> (sigma [N], geometry features [N, geo_feat_dim]) in the grid's dtype."""
-        return self._decode_density(self.features(x.to(self.grid.dtype)))
+        x = x.to(self.grid.dtype)
+        return self._decode_density(self.features(x), x)
 
     def color(self, geo: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         """Geometry features [N, G] from decode() and unit view directions [N, 3] -> rgb [N, 3]."""
@@ -101,6 +113,33 @@ class VoxelField(nn.Module):
         vol = self.grid.permute(3, 0, 1, 2)[None]
         new = F.interpolate(vol, size=res, mode="trilinear", align_corners=True)[0].permute(1, 2, 3, 0)
         self.grid = nn.Parameter(new.contiguous())  # to_voxel re-derives its scale for the new size
+
+    @torch.no_grad()
+    def fit_box(self, aabb: torch.Tensor, resolution: int) -> None:
+        """Move the grid onto a smaller box inside the current one (the occupancy grid's tightened box):
+        resample the field's features at the new vertices (its own trilinear lookup, so an affine field is
+        kept exactly), shape_for(resolution) of the new box; density is then 0 outside the box. The grid
+        becomes a new Parameter, as in upsample(). Rare (once a run): reads the box on the host."""
+        box = aabb.detach().to(self.aabb)
+        extent = (box[1] - box[0]).tolist()
+        res = tuple(max(2, round(resolution * e / max(extent))) for e in extent)
+        axes = [torch.linspace(float(box[0, a]), float(box[1, a]), res[a], device=self.grid.device,
+                               dtype=torch.float64) for a in range(3)]
+        verts = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).to(self.grid.dtype)
+        feats = torch.cat([self.features(verts[s:s + (1 << 20)]) for s in range(0, verts.shape[0], 1 << 20)])
+        self.grid = nn.Parameter(feats.reshape(*res, -1).contiguous())
+        self.aabb.copy_(box)
+        self._fitted.fill_(True)
+        self.fitted = True
+        self._extent = extent
+        self._set_voxel_scale()
+
+    def shape_for(self, resolution: int) -> tuple[int, int, int]:
+        """Grid shape of a schedule resolution: (r, r, r), or for a fitted box near-cubic voxels with r
+        vertices along its longest side (at least 2 along any)."""
+        if self._extent is None:
+            return (resolution,) * 3
+        return tuple(max(2, round(resolution * e / max(self._extent))) for e in self._extent)
 
     def voxel_size(self) -> torch.Tensor:
         """[3] voxel side lengths, the inverse of the voxel scale (no host-to-device copy)."""

@@ -155,7 +155,7 @@ class OccupancyGrid(nn.Module):
     def __init__(self, aabb: torch.Tensor, resolution=128, levels: int = 4, step: float | None = None,
                  update_every: int = 16, warmup_steps: int = 256, decay: float = 0.95, threshold: float = 0.01,
                  tighten_box: bool = False, max_samples: int = 1 << 18, early_stop_eps: float = 1e-4,
-                 seed: int = 0):
+                 seed: int = 0, tighten_step: int = 0):
         super().__init__()
         aabb = aabb.detach().float().clone()
         res = _as_res(resolution)
@@ -166,6 +166,7 @@ class OccupancyGrid(nn.Module):
         self.decay = decay
         self.tau = threshold
         self.tighten_box = tighten_box
+        self.tighten_step = tighten_step  # tighten at the first update past warm-up and this step
         self.max_samples = max_samples
         self.early_stop_eps = early_stop_eps
         self.seed = seed
@@ -188,11 +189,16 @@ class OccupancyGrid(nn.Module):
     def from_config(cls, cfg, aabb: torch.Tensor, step: float, early_stop_eps: float = 1e-4, seed: int = 0):
         """From an OccupancyConfig; `step` is the marching step the threshold refers to."""
         return cls(aabb, cfg.resolution, cfg.levels, step, cfg.update_every, cfg.warmup_steps, cfg.decay,
-                   cfg.threshold, cfg.tighten_box, cfg.max_samples, early_stop_eps, seed)
+                   cfg.threshold, cfg.tighten_box, cfg.max_samples, early_stop_eps, seed, cfg.tighten_step)
 
     @property
     def resolution(self) -> tuple[int, int, int]:
         return tuple(self.density.shape)
+
+    @property
+    def tightened(self) -> bool:
+        """Whether the box was tightened (once, past warm-up and tighten_step, with tighten_box)."""
+        return self._tightened
 
     def cell_size(self) -> torch.Tensor:
         """[3] side lengths of a level-0 cell."""
@@ -262,7 +268,8 @@ class OccupancyGrid(nn.Module):
 
         Warm-up (step < warmup_steps) evaluates every cell and keeps every seen cell occupied; later a
         random quarter of the cells plus the occupied ones (up to another quarter) are evaluated and cells
-        at or under `threshold` are skipped. After warm-up the box is tightened once if tighten_box.
+        at or under `threshold` are skipped. With tighten_box the box is tightened once, at the first update
+        past warm-up and tighten_step (a young field's floaters would keep it loose).
         Returns whether it updated. No host sync (tightening aside, which happens once).
         """
         if step % self.update_every:
@@ -284,7 +291,7 @@ class OccupancyGrid(nn.Module):
         self.density = decayed_max(self.density.reshape(-1), fresh, self.decay).reshape(self.resolution)
         self.rebuild(step)
         self.n_updates += 1
-        if self.tighten_box and not warm and not self._tightened:
+        if self.tighten_box and not warm and step >= self.tighten_step and not self._tightened:
             self.tighten()
         return True
 

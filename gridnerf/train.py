@@ -152,17 +152,27 @@ class Trainer:
 
     def _maybe_upsample(self):
         for s, res in self.resolution_schedule[1:]:
-            if s == self.global_step and tuple(self.field.resolution) != (res,) * 3:
-                self.field.upsample(res)
-                mlp_state = self.optimizer.state_dict()
-                self._build_optimizer()
-                # Keep the MLP's Adam moments; the grid's restart at its new size.
-                mlp_params = self.optimizer.param_groups[1]["params"]
-                old = mlp_state["state"]
-                for i, p in enumerate(mlp_params):
-                    if (i + 1) in old:
-                        self.optimizer.state[p] = {k: v.clone() if torch.is_tensor(v) else v
-                                                   for k, v in old[i + 1].items()}
+            if s == self.global_step and tuple(self.field.resolution) != self.field.shape_for(res):
+                self.field.upsample(self.field.shape_for(res))
+                self._rebuild_optimizer_for_new_grid()
+
+    def _maybe_fit_box(self):
+        """field.fit_box: once the occupancy box has tightened, move the grid onto it at the current
+        schedule resolution along its longest side (one host read of the box, once a run)."""
+        if self.cfg.field.fit_box and self.estimator.tightened and not self.field.fitted:
+            self.field.fit_box(self.estimator.aabb, max(self.field.resolution))
+            self._rebuild_optimizer_for_new_grid()
+
+    def _rebuild_optimizer_for_new_grid(self):
+        """After the grid became a new Parameter: a new optimiser that keeps the MLP's Adam moments (the
+        grid's restart at its new size)."""
+        mlp_state = self.optimizer.state_dict()
+        self._build_optimizer()
+        mlp_params = self.optimizer.param_groups[1]["params"]
+        old = mlp_state["state"]
+        for i, p in enumerate(mlp_params):
+            if (i + 1) in old:
+                self.optimizer.state[p] = {k: v.clone() if torch.is_tensor(v) else v for k, v in old[i + 1].items()}
 
     def sample_batch(self, n_rays: int):
         """Random training rays across all pixels of all views: origins, dirs [n, 3], target rgb [n, 3] and
@@ -201,6 +211,7 @@ class Trainer:
         if self.estimator is not None:
             if self.estimator.update(self.global_step, self.field.density):  # every update_every steps
                 self.after_occupancy_update()
+                self._maybe_fit_box()
             n_rays, capacity = self.budget.plan()  # from an earlier step's demand: no sync
             self.estimator.capacity = capacity  # (a replayed graph keeps the buffer it was captured with)
         self._step_index.fill_(self.global_step)

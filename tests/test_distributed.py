@@ -38,7 +38,8 @@ def tiny_config(occupancy: bool) -> Config:
 
 
 def params(trainer):
-    return {k: v.detach().clone() for k, v in trainer.field.state_dict().items()}
+    """The field's floating-point state (parameters and float buffers such as its box)."""
+    return {k: v.detach().clone() for k, v in trainer.field.state_dict().items() if v.is_floating_point()}
 
 
 def occupancy_state(trainer):
