@@ -107,7 +107,7 @@ def _run_setup(args, dev):
     field = trainer.field.eval()
     vc = trainer.cfg.visibility
     res = args.grid_resolution or vc.grid_resolution or None
-    grid = MarchGrid.from_field(field, res)
+    grid = MarchGrid.from_field(field, res, aabb=trainer.aabb)  # the head's box (a fitted field's is smaller)
     cams = trainer.scene.test.cameras
     views = [(cams.c2w[i].to(dev), cams.intrinsics[i].to(dev), cams.width, cams.height)
              for i in range(min(args.views, len(cams)))]

@@ -244,6 +244,8 @@ class DistributedTrainer(Trainer):
                 for v in m.state_dict().values():
                     if v.numel():
                         dist.broadcast(v, src=0)
+                if hasattr(m, "sync_host_state"):  # buffers written in place: refresh the field's host mirrors
+                    m.sync_host_state()
         if self.estimator is not None:
             self._occ_tightened = bool(getattr(self.estimator, "_tightened", False))
         self._synced = True

@@ -63,6 +63,11 @@ class VoxelField(nn.Module):
         if prefix + "_fitted" not in state_dict:  # a checkpoint from before fit_box: an unfitted grid
             state_dict[prefix + "_fitted"] = torch.zeros(1, dtype=torch.bool)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self.sync_host_state()
+
+    def sync_host_state(self) -> None:
+        """Re-derive the host mirrors (fitted, box extents, voxel scale) from the buffers, after they were
+        loaded or written in place (a state dict, a broadcast). Reads the device."""
         self.fitted = bool(self._fitted)
         self._extent = (self.aabb[1] - self.aabb[0]).tolist() if self.fitted else None
         self._set_voxel_scale()  # the box or the grid may have changed

@@ -395,8 +395,9 @@ class OccupancyGrid(nn.Module):
             if self.early_stop_eps > 0 and marched:
                 keep = transmittance_before(sigma.to(t0.dtype), t0, t1, ray_idx, rays_o.shape[0]) >= self.early_stop_eps
                 kept = keep.nonzero().squeeze(1)  # one host sync for the gathers (a mask index syncs each)
-                ray_idx, t0, t1, sigma = ray_idx[kept], t0[kept], t1[kept], sigma[kept]
-                geo = geo[kept] if decode else None
+                ray_idx, t0, t1 = ray_idx[kept], t0[kept], t1[kept]
+                if decode:
+                    sigma, geo = sigma[kept], geo[kept]
         if self._stats is not None:
             near, far = ray_aabb_intersect(rays_o, rays_d, self.scene_aabb.to(rays_o))
             box = torch.where(far > near, torch.ceil(far / step - 0.5) - torch.ceil(near / step - 0.5), 0.0).sum()

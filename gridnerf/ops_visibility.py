@@ -129,13 +129,14 @@ def vertex_points(aabb: torch.Tensor, res) -> torch.Tensor:
 
 
 @torch.no_grad()
-def density_grid(field, resolution=None, chunk: int = 1 << 18) -> torch.Tensor:
-    """Sample field.density on a vertex grid over field.aabb: [X, Y, Z] (stop-gradient, float32).
+def density_grid(field, resolution=None, chunk: int = 1 << 18, aabb: torch.Tensor | None = None) -> torch.Tensor:
+    """Sample field.density on a vertex grid over aabb [2, 3] (default field.aabb): [X, Y, Z]
+    (stop-gradient, float32).
 
     resolution: an int, a triple, or None for the field's own grid resolution. The lattice matches the
     kernel's: vertex i of axis a sits at lo + i / (res - 1) * (hi - lo).
     """
-    aabb = field.aabb
+    aabb = field.aabb if aabb is None else aabb
     if resolution is None:
         res = tuple(field.resolution)
     elif isinstance(resolution, int):

@@ -173,9 +173,11 @@ class MarchGrid:
 
     @staticmethod
     def from_field(field, resolution=None, occ_resolution: int | None = None, step: float | None = None,
-                   eps: float = 1e-4, threshold: float = 1e-3) -> "MarchGrid":
-        dens = density_grid(field, resolution)
-        aabb = field.aabb.float()
+                   eps: float = 1e-4, threshold: float = 1e-3, aabb: torch.Tensor | None = None) -> "MarchGrid":
+        """Bake field.density over aabb (default the field's box; a head's probe needs the head's box,
+        which a fitted field (field.fit_box) no longer shares)."""
+        aabb = (field.aabb if aabb is None else aabb).detach().float().clone()  # not the field's own tensor
+        dens = density_grid(field, resolution, aabb=aabb.to(field.aabb.device))
         if step is None:
             voxel = float(((aabb[1] - aabb[0]) / (torch.tensor(dens.shape, device=aabb.device) - 1)).min())
             step = 0.5 * voxel
@@ -244,7 +246,7 @@ class Distiller:
         self.head = head
         self.field = field
         self.grid_resolution = grid_resolution
-        self.grid = grid if grid is not None else MarchGrid.from_field(field, grid_resolution)
+        self.grid = grid if grid is not None else MarchGrid.from_field(field, grid_resolution, aabb=head.aabb)
         head.set_probe(self.grid.density, copy=False)
         self.weight = weight
         self.batch = batch
@@ -267,7 +269,7 @@ class Distiller:
             return
         same = self.grid_resolution is not None or tuple(self.grid.density.shape) == tuple(self.field.resolution)
         self.grid = MarchGrid.from_field(self.field, self.grid_resolution, step=self.grid.step if same else None,
-                                         eps=self.grid.eps)
+                                         eps=self.grid.eps, aabb=self.head.aabb)
         self.head.set_probe(self.grid.density, copy=False)
 
     def sample(self, rays=None):

@@ -110,7 +110,7 @@ def cmd_distill(args) -> int:
     dev = trainer.device
     seed = trainer.cfg.train.seed + SEED_OFFSET
     t0 = time.perf_counter()
-    grid = MarchGrid.from_field(field, vc.grid_resolution or None)
+    grid = MarchGrid.from_field(field, vc.grid_resolution or None, aabb=trainer.aabb)  # the head's box
     head = seeded_head(vc, trainer.aabb, seed)
     gen = torch.Generator(device=dev).manual_seed(seed + 1)
     dist = Distiller(head, grid=grid, lr=vc.lr, lr_grid=vc.lr_grid, batch=vc.batch,
@@ -152,7 +152,7 @@ def save_joint_head(trainer, run, pairs: int = 1 << 15, n_rays: int = 1 << 14) -
                 f"{trainer.global_step}); no {HEAD_FILE} written (run `gridnerf distill {run.path}`)")
         run.log(note)
         return note
-    grid = MarchGrid.from_field(trainer.field, vc.grid_resolution or None)
+    grid = MarchGrid.from_field(trainer.field, vc.grid_resolution or None, aabb=trainer.aabb)  # the head's box
     g_state = trainer.generator.get_state()
     try:
         rays = _surface_rays(trainer, n_rays)

@@ -46,8 +46,9 @@ def test_field_march_runs_no_colour_net(bench, device):
     aabb = torch.tensor([[-1.0] * 3, [1.0] * 3], device=device)
     field = VoxelField(aabb, 12, feat_dim=8, hidden=16, geo_feat_dim=7, density_shift=1.0, init_scale=1.0).to(device)
     grid = OccupancyGrid(aabb, resolution=8, levels=2, early_stop_eps=1e-4).to(device)
-    calls = []
+    calls, density_calls = [], []
     field.color_net.register_forward_hook(lambda *a: calls.append(1))
+    field.density_net.register_forward_hook(lambda *a: density_calls.append(1))
     x = (torch.rand(500, 3, device=device) * 2 - 1) * 0.9
     w = torch.nn.functional.normalize(torch.randn(500, 3, device=device), dim=-1)
 
@@ -60,8 +61,10 @@ def test_field_march_runs_no_colour_net(bench, device):
 
     with torch.no_grad():
         v, d = bench.field_march(field, aabb, 0.02, grid, 256)(x, w)
+        once = len(density_calls)  # two chunks of 256 rays, one density pass each
         v2, d2 = bench.field_march(DensityField(), aabb, 0.02, grid, 256)(x, w)
     assert not calls
+    assert once == 2 and len(density_calls) - once == 4  # the two-pass path: early-stop test, then query
     torch.testing.assert_close(v, v2, atol=1e-6, rtol=0)
     torch.testing.assert_close(d, d2, atol=1e-5, rtol=0)
     assert float(v.min()) < 0.5 < float(v.max())

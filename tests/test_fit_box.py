@@ -112,3 +112,25 @@ def test_fit_box_needs_a_tightened_occupancy_box():
     with pytest.raises(ConfigError, match="field.fit_box"):
         validate(cfg)
     validate(fit_config())
+
+
+def test_a_fitted_fields_visibility_snapshot_covers_the_heads_box():
+    """The head's probe reads its density snapshot as spanning the head's (scene) box: a Distiller of a
+    fitted field must bake it over that box, not the field's smaller one, and never share the field's
+    box tensor (fit_box writes into it)."""
+    from gridnerf.config import VisibilityConfig
+    from gridnerf.visibility import Distiller, MarchGrid, head_from_config
+
+    field, _ = affine_field("cpu")
+    baked = MarchGrid.from_field(field, 6)
+    assert baked.aabb.data_ptr() != field.aabb.data_ptr()
+    field.fit_box(torch.tensor([[-0.3, -0.9, -0.5], [0.5, 0.7, 0.1]]), 12)
+    torch.testing.assert_close(baked.aabb, BOX)  # the earlier snapshot keeps its own box
+    head = head_from_config(VisibilityConfig(resolution=4, probe_samples=2), BOX)
+    dist = Distiller(head, field=field, grid_resolution=9)
+    torch.testing.assert_close(dist.grid.aabb, BOX)
+    outside = dist.grid.density[0]  # the x = -1 face lies outside the fitted box: density 0 there
+    assert (outside == 0).all() and (dist.grid.density[3:6, 1:7, 2:5] > 0).all()  # vertices inside
+    assert (dist.grid.density[:, 7] == 0).all()  # y = 0.75, past the fitted 0.7
+    dist.refresh()
+    torch.testing.assert_close(dist.grid.aabb, BOX)

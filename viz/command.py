@@ -271,8 +271,9 @@ class _View:
         from .grids import density_volume
 
         if self._density is None:
-            res = self.resolution or max(self.field.resolution)
-            self._density = density_volume(self.field, res, aabb=self.t.aabb)
+            fitted = getattr(self.field, "fitted", False)  # field.fit_box: nothing outside its own box
+            res = self.resolution or (tuple(self.field.resolution) if fitted else max(self.field.resolution))
+            self._density = density_volume(self.field, res, aabb=self.field.aabb if fitted else self.t.aabb)
         return self._density
 
     def shown(self, vol, what: str, how: str):

@@ -213,7 +213,9 @@ def _load_split(root: Path, split: str, bg: torch.Tensor, downscale: int, max_im
         img, alpha = read_image(img_path, bg, f"{where} of {path.name}")
         first = check_size(img, img_path, first, split)
         images.append(area_downscale(img, downscale))
-        alphas.append(None if alpha is None else area_downscale(alpha, downscale)[..., 0])
+        # alpha of the train split only (random backgrounds), copied out of the RGBA frame it views
+        alphas.append(None if alpha is None or split != "train" else
+                      np.ascontiguousarray(area_downscale(alpha, downscale)[..., 0]))
         names.append(fp)
     w, h = first[:2]
     focal = 0.5 * w / math.tan(0.5 * angle)

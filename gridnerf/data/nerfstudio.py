@@ -161,7 +161,9 @@ def load_nerfstudio(source, *, background: str = "white", downscale: int = 1, ma
             first = check_size(img, img_path, first, split)
             intr.append(_intrinsics(f, meta, img.shape[1], img.shape[0], path, img_path, at))
             images.append(area_downscale(img, downscale))
-            alphas.append(None if alpha is None else area_downscale(alpha, downscale)[..., 0])
+            # alpha of the train split only (random backgrounds), copied out of the RGBA frame it views
+            alphas.append(None if alpha is None or split != "train" else
+                          np.ascontiguousarray(area_downscale(alpha, downscale)[..., 0]))
             c2ws.append(c2w)
         if images[0].shape[0] == 0 or images[0].shape[1] == 0:
             raise data_error(first[2], f"downscale {downscale} leaves no pixels of a {first[0]}x{first[1]} image")

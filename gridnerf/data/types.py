@@ -27,7 +27,8 @@ class Cameras:
 class Split:
     """Images of one split with their cameras; images [N, H, W, 3] float32 in [0, 1], already
     composited over the scene background; alpha [N, H, W] float32 their coverage where the source had
-    one (RGBA photographs, rendered scenes), else None. Training over random backgrounds needs it."""
+    one (RGBA photographs of a train split, rendered scenes), else None. Training over random
+    backgrounds needs it."""
 
     images: torch.Tensor
     cameras: Cameras
