@@ -176,6 +176,9 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("density", torch.zeros(res, device=dev))
         self.register_buffer("threshold", torch.zeros(1, device=dev))
         self.register_buffer("n_updates", torch.zeros((), dtype=torch.int64, device=dev))
+        # [1] bool: tightened once already (also when the crop kept the whole box), so a resumed run
+        # does not tighten again; _tightened is its host copy
+        self.register_buffer("tightened_flag", torch.zeros(1, dtype=torch.bool, device=dev))
         self.register_buffer("bitfield", torch.zeros(0, dtype=torch.uint8, device=dev))
         self.register_buffer("levels", torch.zeros(0, 4, dtype=torch.int32, device=dev), persistent=False)
         self._set_occupied(torch.ones(res, dtype=torch.bool, device=dev))
@@ -335,6 +338,7 @@ class OccupancyGrid(nn.Module):
         its value and bits); returns the new box [2, 3]. No-op without occupied cells. Host sync."""
         occ = self.occupied(0)
         self._tightened = True
+        self.tightened_flag.fill_(True)
         if not bool(occ.any()):
             return self.aabb
         idx = occ.nonzero()
@@ -353,9 +357,12 @@ class OccupancyGrid(nn.Module):
         for name in ("density", "bitfield"):
             if prefix + name in state_dict:
                 setattr(self, name, torch.empty_like(state_dict[prefix + name], device=self.density.device))
+        if prefix + "tightened_flag" not in state_dict and prefix + "aabb" in state_dict:  # an older checkpoint
+            cropped = not torch.equal(state_dict[prefix + "aabb"].cpu(), state_dict[prefix + "scene_aabb"].cpu())
+            state_dict[prefix + "tightened_flag"] = torch.tensor([cropped])
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         self._set_levels()
-        self._tightened = not torch.equal(self.aabb, self.scene_aabb)
+        self._tightened = bool(self.tightened_flag)
 
     # -- sampling -----------------------------------------------------------------------------------------
 

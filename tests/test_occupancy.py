@@ -215,7 +215,7 @@ def test_tighten_box_in_update_and_state_dict_roundtrip(device):
     torch.save(grid.state_dict(), buf)
     buf.seek(0)
     state = torch.load(buf, weights_only=True)
-    assert set(state) == {"scene_aabb", "aabb", "density", "threshold", "n_updates", "bitfield"}
+    assert set(state) == {"scene_aabb", "aabb", "density", "threshold", "n_updates", "bitfield", "tightened_flag"}
     fresh = OccupancyGrid(AABB, resolution=24, levels=4, tighten_box=True).to(device)
     fresh.load_state_dict(state)
     for name in state:
@@ -228,6 +228,30 @@ def test_tighten_box_in_update_and_state_dict_roundtrip(device):
     assert all(torch.equal(x, y) for x, y in zip(a, b))
     fresh.update(3, sphere_density)
     assert fresh.resolution == grid.resolution  # not tightened twice
+    # an older checkpoint (no flag) counts as tightened when its box was cropped
+    old = {k: v for k, v in state.items() if k != "tightened_flag"}
+    older = OccupancyGrid(AABB, resolution=24, levels=4, tighten_box=True).to(device)
+    older.load_state_dict(old)
+    assert older.tightened
+
+
+def test_a_tightening_that_kept_the_whole_box_is_not_repeated_after_a_resume(device):
+    """Cells occupied up to the box faces: the crop keeps the whole box, yet the grid counts as
+    tightened, in its state too, so a resumed run does not tighten later at another point."""
+    grid = OccupancyGrid(AABB, resolution=8, levels=2, warmup_steps=1, update_every=1, tighten_box=True).to(device)
+    everywhere = lambda x: torch.full((x.shape[0],), 50.0, device=x.device)
+    grid.update(0, everywhere)
+    grid.update(1, everywhere)
+    assert grid.tightened and torch.equal(grid.aabb, grid.scene_aabb)
+    fresh = OccupancyGrid(AABB, resolution=8, levels=2, warmup_steps=1, update_every=1, tighten_box=True).to(device)
+    fresh.load_state_dict(grid.state_dict())
+    assert fresh.tightened  # (a flag derived from the box alone would say False here)
+    with torch.no_grad():
+        fresh.density.fill_(0.0)
+        fresh.density[2:4, 2:4, 2:4] = 50.0  # a small occupied core: an untightened grid would now crop
+    fresh.rebuild(2)
+    fresh.update(2, lambda x: torch.zeros(x.shape[0], device=x.device))
+    assert fresh.resolution == (8, 8, 8)
 
 
 def test_sample_budget_plans_rays_and_capacity():
