@@ -132,6 +132,7 @@ class StepGraph:
             self.failure = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
             self.drop()
             est.demand = eager_demand  # not the failed capture's (never computed) count
+            release_generators(t)
             torch.cuda.synchronize(t.device)
             return result
         self.graph, self.static = graph, static
@@ -146,3 +147,13 @@ class StepGraph:
     def summary(self) -> dict:
         return {"captures": self.captures, "replays": self.replays, "failure": self.failure,
                 "rays": self.rays, "capacity": self.capacity}
+
+
+def release_generators(trainer) -> None:
+    """After a failed capture: torch puts the generators registered with a graph (the trainer's, and the
+    device's default one, which every capture registers) back out of capture mode only when capture_end
+    succeeds, and every later random draw on them raises "Offset increment outside graph capture". A
+    fresh copy of each one's state (seed and offset kept, not capturing) lets training go on eagerly."""
+    index = trainer.device.index if trainer.device.index is not None else torch.cuda.current_device()
+    for gen in (trainer.generator, torch.cuda.default_generators[index]):
+        gen.graphsafe_set_state(gen.clone_state())

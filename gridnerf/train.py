@@ -16,6 +16,7 @@ from .field import VoxelField, default_step, grid_tv
 from .metrics import psnr, ssim
 from .occupancy import OccupancyGrid, SampleBudget
 from .render import render_rays
+from .types import RenderOutput
 from .step_graph import StepGraph, unsupported_reason
 from .visibility import JointDistillation
 
@@ -246,6 +247,9 @@ class Trainer:
         self.reduce_gradients()
         self._guard_non_finite(loss)
         self.optimizer.step()
+        # detached: a render output that kept its autograd graph would keep this step's graph (and its
+        # parameters' AccumulateGrad nodes, tied to this stream) alive into the next step or a capture
+        out = RenderOutput(out.rgb.detach(), out.opacity.detach(), out.depth.detach(), out.samples_per_ray.detach())
         return o, d, out, loss.detach()
 
     def _guard_non_finite(self, loss: torch.Tensor) -> None:

@@ -35,6 +35,15 @@ def scene():
     return make_procedural_scene("spheres", resolution=32, n_train=12, n_test=2)
 
 
+def train_reporting(trainer, **kwargs):
+    """trainer.train(**kwargs); an error on the way names the graph's summary (a failed capture's reason)."""
+    try:
+        trainer.train(**kwargs)
+    except Exception as err:
+        summary = trainer.step_graph.summary() if trainer.step_graph is not None else None
+        raise AssertionError(f"training failed ({type(err).__name__}: {err}); step graph: {summary}") from err
+
+
 def test_cpu_trainer_builds_no_graph(scene):
     trainer = Trainer(small_config("cpu", True), scene)
     assert trainer.step_graph is None and trainer.step_graph_reason == "not on CUDA"
@@ -63,7 +72,7 @@ def test_cuda_graph_replay_follows_the_eager_step(scene, synced_budget):
     for name, graph in (("eager", False), ("eager_again", False), ("graph", True)):
         trainer = Trainer(small_config("cuda", graph), scene)
         losses = []
-        trainer.train(callback=lambda tr, loss: losses.append(loss))
+        train_reporting(trainer, callback=lambda tr, loss: losses.append(loss))
         runs[name] = trainer, torch.stack(losses).cpu()
     (eager, loss_e), (again, loss_a), (graphed, loss_g) = runs["eager"], runs["eager_again"], runs["graph"]
     summary = graphed.step_graph.summary()
@@ -88,7 +97,7 @@ def test_cuda_graph_replay_follows_the_eager_step(scene, synced_budget):
 @cuda
 def test_cuda_graph_steps_do_not_synchronise(scene):
     trainer = Trainer(small_config("cuda", True), scene)
-    trainer.train(steps=60)
+    train_reporting(trainer, steps=60)
     assert trainer.step_graph.graph is not None, trainer.step_graph.summary()
     replays = trainer.step_graph.replays
     torch.cuda.set_sync_debug_mode("error")
@@ -104,7 +113,7 @@ def test_cuda_graph_steps_do_not_synchronise(scene):
 def test_cuda_graph_learning_rate_follows_the_schedule(scene):
     """The lr lives in device tensors the graph reads: after training it equals the eager schedule's."""
     trainer = Trainer(small_config("cuda", True), scene)
-    trainer.train(steps=80)
+    train_reporting(trainer, steps=80)
     tc = trainer.cfg.train
     scale = tc.lr_decay ** (80 / tc.steps)
     lrs = {g["name"]: float(g["lr"]) for g in trainer.optimizer.param_groups}
@@ -117,3 +126,27 @@ def test_cuda_graph_learning_rate_follows_the_schedule(scene):
     trainer.step()
     assert sg.replays == replays + 1, sg.summary()
     assert all(g["lr"] is t for g, t in zip(trainer.optimizer.param_groups, before))
+
+
+def test_a_failed_capture_releases_the_registered_generators(monkeypatch):
+    """After a failed capture the trainer's generator and the device's default one get a fresh copy of
+    their state (torch leaves them in capture mode); plumbing only, on stand-ins (CPU generators cannot)."""
+    from types import SimpleNamespace
+
+    from gridnerf.step_graph import release_generators
+
+    class Gen:
+        def __init__(self):
+            self.set = []
+
+        def clone_state(self):
+            return ("state of", self)
+
+        def graphsafe_set_state(self, state):
+            self.set.append(state)
+
+    own, default = Gen(), Gen()
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "default_generators", (Gen(), default))
+    release_generators(SimpleNamespace(device=torch.device("cuda"), generator=own))
+    assert own.set == [("state of", own)] and default.set == [("state of", default)]
