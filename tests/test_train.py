@@ -25,24 +25,8 @@ def full_tv(grid):
     return sum(float((grid.diff(dim=a) ** 2).mean()) for a in range(3))
 
 
-def test_tv_weight_smooths_the_trained_grid():
-    scene = make_procedural_scene("spheres", resolution=16, n_train=6, n_test=1)
-    grids = {}
-    for weight in (0.0, 1.0):
-        cfg = Config()
-        cfg.field.resolution = 20
-        cfg.render.step_divisions = 64
-        cfg.train.batch_rays = 256
-        cfg.train.device = "cpu"
-        cfg.train.tv_weight = weight
-        cfg.occupancy.enabled = False
-        trainer = Trainer(cfg, scene)
-        trainer.train(steps=40)
-        grids[weight] = trainer.field.grid.detach()
-    assert full_tv(grids[1.0]) < 0.5 * full_tv(grids[0.0])
-
-
 def tiny_config(**train):
+    """A 20^3 field, 256 rays a step, no occupancy grid, on the CPU; `train` overrides [train] keys."""
     cfg = Config()
     cfg.field.resolution = 20
     cfg.render.step_divisions = 64
@@ -52,6 +36,16 @@ def tiny_config(**train):
     for k, v in train.items():
         setattr(cfg.train, k, v)
     return cfg
+
+
+def test_tv_weight_smooths_the_trained_grid():
+    scene = make_procedural_scene("spheres", resolution=16, n_train=6, n_test=1)
+    grids = {}
+    for weight in (0.0, 1.0):
+        trainer = Trainer(tiny_config(tv_weight=weight), scene)
+        trainer.train(steps=40)
+        grids[weight] = trainer.field.grid.detach()
+    assert full_tv(grids[1.0]) < 0.5 * full_tv(grids[0.0])
 
 
 def test_random_background_recomposites_the_target():
