@@ -126,8 +126,8 @@ class VoxelField(nn.Module):
         kept exactly), shape_for(resolution) of the new box; density is then 0 outside the box. The grid
         becomes a new Parameter, as in upsample(). Rare (once a run): reads the box on the host."""
         box = aabb.detach().to(self.aabb)
-        extent = (box[1] - box[0]).tolist()
-        res = tuple(max(2, round(resolution * e / max(extent))) for e in extent)
+        self._extent = (box[1] - box[0]).tolist()
+        res = self.shape_for(resolution)
         axes = [torch.linspace(float(box[0, a]), float(box[1, a]), res[a], device=self.grid.device,
                                dtype=torch.float64) for a in range(3)]
         verts = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).to(self.grid.dtype)
@@ -136,7 +136,6 @@ class VoxelField(nn.Module):
         self.aabb.copy_(box)
         self._fitted.fill_(True)
         self.fitted = True
-        self._extent = extent
         self._set_voxel_scale()
 
     def shape_for(self, resolution: int) -> tuple[int, int, int]:
