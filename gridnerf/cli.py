@@ -472,10 +472,7 @@ def cmd_export(args) -> int:
         mesh_path, grid_path = run.path / "mesh.ply", run.path / "density.vti"
     trainer = load_run(run, args.device, training_views=False)
     field = trainer.field
-    # a fitted field (field.fit_box) holds nothing outside its own box: sample that, at its own vertices
-    box = field.aabb if field.fitted else trainer.aabb
-    res = args.resolution or (field.resolution if field.fitted else max(field.resolution))
-    grid = ex.sample_density(field, box, res)
+    grid = ex.sample_density(field, *ex.default_lattice(field, trainer.aabb, args.resolution))
     voxel = float(field.voxel_size().max())
     level = args.level
     if level is None:

@@ -22,6 +22,15 @@ class DensityGrid:
     spacing: np.ndarray     # [3] distance between neighbouring samples
 
 
+def default_lattice(field, scene_aabb: torch.Tensor, resolution: int | None = None):
+    """(box [2, 3], resolution) to sample a field on: the scene box at `resolution` (default the field's
+    largest side), or for a fitted field (field.fit_box), which holds nothing outside its own box, that
+    box at `resolution` (default its own vertices)."""
+    if getattr(field, "fitted", False):
+        return field.aabb, resolution or tuple(field.resolution)
+    return scene_aabb, resolution or max(field.resolution)
+
+
 @torch.no_grad()
 def sample_density(field, aabb: torch.Tensor, resolution, chunk: int = 1 << 18) -> DensityGrid:
     """Query field.density on a resolution^3 (or [rx, ry, rz]) vertex grid spanning aabb [2, 3]."""

@@ -268,12 +268,12 @@ class _View:
         return pl
 
     def density_grid(self):
+        from ..export import default_lattice
         from .grids import density_volume
 
         if self._density is None:
-            fitted = getattr(self.field, "fitted", False)  # field.fit_box: nothing outside its own box
-            res = self.resolution or (tuple(self.field.resolution) if fitted else max(self.field.resolution))
-            self._density = density_volume(self.field, res, aabb=self.field.aabb if fitted else self.t.aabb)
+            box, res = default_lattice(self.field, self.t.aabb, self.resolution)
+            self._density = density_volume(self.field, res, aabb=box)
         return self._density
 
     def shown(self, vol, what: str, how: str):

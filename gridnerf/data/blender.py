@@ -124,6 +124,20 @@ def read_image(path: Path, background: torch.Tensor, where: str) -> tuple[np.nda
     return rgb, alpha
 
 
+def train_alpha(alpha: np.ndarray | None, split: str, downscale: int) -> np.ndarray | None:
+    """A frame's coverage [H', W'] as a split keeps it: only for the train split (random backgrounds),
+    area-filtered and copied out of the RGBA frame it views; else None."""
+    if alpha is None or split != "train":
+        return None
+    return np.ascontiguousarray(area_downscale(alpha, downscale)[..., 0])
+
+
+def stack_alpha(alphas: list) -> torch.Tensor | None:
+    """[N, H, W] from the frames' alphas, only where every frame had one (a mixed split trains over its
+    own background), else None."""
+    return torch.from_numpy(np.stack(alphas)) if alphas and all(a is not None for a in alphas) else None
+
+
 def area_downscale(img: np.ndarray, factor: int) -> np.ndarray:
     """Mean over factor x factor blocks: [H, W, C] -> [H // f, W // f, C] (a ragged edge is cropped)."""
     if factor == 1:
@@ -213,9 +227,7 @@ def _load_split(root: Path, split: str, bg: torch.Tensor, downscale: int, max_im
         img, alpha = read_image(img_path, bg, f"{where} of {path.name}")
         first = check_size(img, img_path, first, split)
         images.append(area_downscale(img, downscale))
-        # alpha of the train split only (random backgrounds), copied out of the RGBA frame it views
-        alphas.append(None if alpha is None or split != "train" else
-                      np.ascontiguousarray(area_downscale(alpha, downscale)[..., 0]))
+        alphas.append(train_alpha(alpha, split, downscale))
         names.append(fp)
     w, h = first[:2]
     focal = 0.5 * w / math.tan(0.5 * angle)
@@ -224,9 +236,7 @@ def _load_split(root: Path, split: str, bg: torch.Tensor, downscale: int, max_im
         raise data_error(first[2], f"downscale {downscale} leaves no pixels of a {w}x{h} image")
     intr = torch.tensor([focal, focal, 0.5 * w, 0.5 * h], dtype=torch.float32) / downscale
     cams = Cameras(torch.stack(c2ws), intr.repeat(len(images), 1), wd, hd)
-    # alpha only where every frame had one: a mixed split trains over its own background
-    alpha = torch.from_numpy(np.stack(alphas)) if all(a is not None for a in alphas) else None
-    return Split(torch.from_numpy(np.stack(images)), cams, names, alpha)
+    return Split(torch.from_numpy(np.stack(images)), cams, names, stack_alpha(alphas))
 
 
 def load_blender(root, *, background: str = "white", downscale: int = 1, max_images: int | None = None,

@@ -28,7 +28,7 @@ import torch
 from ..errors import DataError
 from .blender import (area_downscale, background_colour, box_tensor, check_downscale, check_size, data_error,
                       evenly_spaced, frames_of, parse_c2w, positive_number, read_image, read_json, require,
-                      resolve_image)
+                      resolve_image, stack_alpha, train_alpha)
 from .types import Cameras, SceneData, Split
 
 NGP_SCALE = 0.33
@@ -161,16 +161,13 @@ def load_nerfstudio(source, *, background: str = "white", downscale: int = 1, ma
             first = check_size(img, img_path, first, split)
             intr.append(_intrinsics(f, meta, img.shape[1], img.shape[0], path, img_path, at))
             images.append(area_downscale(img, downscale))
-            # alpha of the train split only (random backgrounds), copied out of the RGBA frame it views
-            alphas.append(None if alpha is None or split != "train" else
-                          np.ascontiguousarray(area_downscale(alpha, downscale)[..., 0]))
+            alphas.append(train_alpha(alpha, split, downscale))
             c2ws.append(c2w)
         if images[0].shape[0] == 0 or images[0].shape[1] == 0:
             raise data_error(first[2], f"downscale {downscale} leaves no pixels of a {first[0]}x{first[1]} image")
         cams = Cameras(torch.stack(c2ws), torch.tensor(intr, dtype=torch.float32) / downscale,
                        images[0].shape[1], images[0].shape[0])
-        alpha = torch.from_numpy(np.stack(alphas)) if all(a is not None for a in alphas) else None
-        return Split(torch.from_numpy(np.stack(images)), cams, [keys[i] for i in idx], alpha)
+        return Split(torch.from_numpy(np.stack(images)), cams, [keys[i] for i in idx], stack_alpha(alphas))
 
     splits = _split_indices(meta, keys, root, path, test_every)
     a = positive_number(meta.get("aabb_scale", 1), "aabb_scale", path)
