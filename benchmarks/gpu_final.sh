@@ -7,7 +7,8 @@
 # request: "graph" (time-to-PSNR at 30/60 s and a step profile, eager against train.cuda_graph=true, or the
 # space-separated NAME:K=V;K=V variants of SWEEP_VARIANTS; PROFILE_STEPS=0 skips the profile) and
 # "profile" (benchmarks/profile_render.py on the nerv part's run, or on PROFILE_RUN), "render" (`gridnerf
-# bench --run` on that run: accelerated against dense rendering, no training). PACK=1 tars $OUT into one file.
+# bench --run` on that run: accelerated against dense rendering, no training), "probe" (benchmarks/graph_probe.py:
+# which part of the step breaks a CUDA-graph capture, and where). PACK=1 tars $OUT into one file.
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
 OUT=${OUT:-/tmp/out}
@@ -19,6 +20,10 @@ python3 -m pip install -q --no-deps --no-build-isolation --no-index --upgrade --
 if [[ " $PARTS " == *" bench "* ]]; then
   BUDGETS=${BUDGETS:-10,30,60,120} EVAL_VIEWS=${EVAL_VIEWS:-10} DENSE_VIEWS=${DENSE_VIEWS:-8} \
     timeout "${BENCH_S:-400}" bash benchmarks/gpu_bench.sh lego ${BENCH_ARGS:-}
+fi
+if [[ " $PARTS " == *" probe "* ]]; then  # why a CUDA-graph capture of the step fails (benchmarks/graph_probe.py)
+  timeout "${PROBE_S:-120}" python3 -P benchmarks/graph_probe.py --out "$OUT/graph_probe.json" 2>&1 \
+    | grep -v Warning | cut -c1-1500 | tail -20
 fi
 if [[ " $PARTS " == *" tests "* ]]; then
   timeout "${TEST_S:-150}" bash benchmarks/gpu_bench.sh tests

@@ -129,7 +129,7 @@ class StepGraph:
             with torch.cuda.stream(main), torch.cuda.graph(graph, stream=side):
                 static = t._device_step(n_rays)
         except Exception as err:  # noqa: BLE001 (any capture failure: train on eagerly, say why once)
-            self.failure = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+            self.failure = failure_chain(err)
             self.drop()
             est.demand = eager_demand  # not the failed capture's (never computed) count
             release_generators(t)
@@ -147,6 +147,19 @@ class StepGraph:
     def summary(self) -> dict:
         return {"captures": self.captures, "replays": self.replays, "failure": self.failure,
                 "rays": self.rays, "capacity": self.capacity}
+
+
+def failure_chain(err: BaseException) -> str:
+    """One line per exception of err's chain, the first cause first: torch.cuda.graph's exit calls
+    capture_end even when the captured code raised, and its "capture invalidated" error then hides the
+    error that invalidated the capture (kept as its __context__)."""
+    chain, seen = [], set()
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        text = str(err).strip().splitlines()
+        chain.append(f"{type(err).__name__}: {text[0] if text else ''}")
+        err = err.__cause__ or err.__context__
+    return " | then ".join(reversed(chain))
 
 
 def release_generators(trainer) -> None:

@@ -150,3 +150,19 @@ def test_a_failed_capture_releases_the_registered_generators(monkeypatch):
     monkeypatch.setattr(torch.cuda, "default_generators", (Gen(), default))
     release_generators(SimpleNamespace(device=torch.device("cuda"), generator=own))
     assert own.set == [("state of", own)] and default.set == [("state of", default)]
+
+
+def test_failure_chain_names_the_first_cause_first():
+    """torch.cuda.graph's exit raises from capture_end while the body's error is in flight: the reason
+    a failed capture reports must lead with the body's error, not with 'capture invalidated'."""
+    from gridnerf.step_graph import failure_chain
+
+    try:
+        try:
+            raise RuntimeError("operation not permitted when stream is capturing\nmore detail")
+        except RuntimeError:
+            raise RuntimeError("CUDA error: operation failed due to a previous error during capture")
+    except RuntimeError as err:
+        reason = failure_chain(err)
+    assert reason == ("RuntimeError: operation not permitted when stream is capturing | then "
+                      "RuntimeError: CUDA error: operation failed due to a previous error during capture")
