@@ -192,9 +192,10 @@ def _train_curve(name, cfg, scene, budgets, eval_views, bench, save, log):
 
 def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, render_views: int,
               eval_views: int, trainer=None, log=print, dense_views: int | None = None,
-              compare_views: int = 2) -> dict:
+              compare_views: int = 2, no_skip_cfg=None) -> dict:
     """The whole benchmark; writes out/bench.json (after every stage, so a cut-off run keeps what it
-    measured), out/bench.png and out/compare_NNN.png (write_comparisons), and returns the dict."""
+    measured), out/bench.png and out/compare_NNN.png (write_comparisons), and returns the dict.
+    no_skip_cfg: the config of the run without skipping (default: cfg with the occupancy grid off)."""
     out.mkdir(parents=True, exist_ok=True)
     bench = {"date": time.strftime("%Y-%m-%d %H:%M"), "scene": scene.name}
 
@@ -206,7 +207,12 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
         log(f"bench: training (skipping) for budgets {budgets} s")
         trainer = _train_curve("skipping", cfg, scene, budgets, eval_views, bench, save, log)
         if cfg.occupancy.enabled and compare_dense:
-            pending.append(("no_skipping", replace(cfg, occupancy=replace(cfg.occupancy, enabled=False))))
+            if no_skip_cfg is None:
+                no_skip_cfg = replace(cfg, occupancy=replace(cfg.occupancy, enabled=False))
+            pending.append(("no_skipping", no_skip_cfg))
+            from .configfile import config_diff
+
+            bench["config_no_skipping"] = config_diff(cfg, no_skip_cfg)  # what the run without skipping changed
     bench["device"] = str(trainer.device)
     bench["card"] = device_name(trainer.device)
     bench["steps"] = trainer.global_step
@@ -245,6 +251,9 @@ def register(subparsers) -> None:
     src.add_argument("--run", metavar="RUN", help="benchmark an existing run instead of training")
     p.add_argument("--config", metavar="PRESET", help="preset name or TOML path (default: default)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    p.add_argument("--no-skip-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key of the run without skipping only (with --compare-dense), e.g. "
+                        "fewer rays a step: a batch that marches the whole box costs ~40x the samples")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None)
     p.add_argument("--budgets", default="10,30,60,120", help="training budgets in seconds (comma separated)")
     p.add_argument("--render-views", type=int, default=0, help="test views to render (0 = all)")
@@ -268,7 +277,11 @@ def cmd_bench(args) -> int:
         raise ConfigError(f"--budgets {args.budgets!r}: expected seconds separated by commas") from None
     if not budgets or budgets[0] <= 0:
         raise ConfigError("--budgets: every budget must be > 0 seconds")
+    if args.no_skip_set and (args.run or not args.compare_dense):
+        raise ConfigError("--no-skip-set configures the run without skipping: it needs --compare-dense "
+                          "and a training bench (not --run)")
     out = Path(args.out)
+    no_skip_cfg = None
     if args.run:
         from .rundir import RunDir
 
@@ -278,12 +291,16 @@ def cmd_bench(args) -> int:
         sets = list(args.set) + ([f"train.device={args.device}"] if args.device else [])
         cfg = resolve_config(args.config, sets, _scene_extra(args))
         validate(cfg)
+        if args.no_skip_set:
+            no_skip_cfg = resolve_config(args.config, sets + ["occupancy.enabled=false"] + list(args.no_skip_set),
+                                         _scene_extra(args))
+            validate(no_skip_cfg)
         from .train import resolve_device, scene_from_config
 
         scene = scene_from_config(cfg, resolve_device(cfg.train.device))
         trainer = None
     bench = run_bench(cfg, scene, out, budgets, args.compare_dense, args.render_views, args.eval_views, trainer,
-                      dense_views=args.dense_views, compare_views=args.compare_views)
+                      dense_views=args.dense_views, compare_views=args.compare_views, no_skip_cfg=no_skip_cfg)
     acc = bench["accelerated"]
     print(f"bench ({bench['card']}): accelerated {acc['psnr']:.2f} dB, {acc['ms_per_view']:.1f} ms/view, "
           f"{acc['samples_per_ray']:.1f} samples/ray", end="")

@@ -37,3 +37,21 @@ def test_bench_compare_dense_writes_the_contract(tmp_path):
 def test_bench_rejects_bad_budgets(tmp_path):
     assert_error(gridnerf("bench", "--scene", "sphere", "--budgets", "10,x", "--out", tmp_path / "b"), "--budgets")
     assert not (tmp_path / "b").exists()
+
+
+def test_bench_no_skip_set_configures_only_the_run_without_skipping(tmp_path):
+    out = tmp_path / "bench"
+    rc, _, err = gridnerf("bench", "--scene", "sphere", "--config", "tiny", "--compare-dense", "--budgets", "1",
+                          "--render-views", "1", "--eval-views", "1", "--device", "cpu",
+                          "--no-skip-set", "train.batch_rays=64", "--out", out)
+    assert rc == 0, err
+    bench = json.loads((out / "bench.json").read_text())
+    changed = sorted(line.split(":")[0] for line in bench["config_no_skipping"])
+    assert changed == ["occupancy.enabled", "train.batch_rays"], bench["config_no_skipping"]
+    assert set(bench["time_to_psnr"]) == {"skipping", "no_skipping"}
+
+
+def test_bench_no_skip_set_needs_a_training_bench_with_compare_dense(tmp_path):
+    assert_error(gridnerf("bench", "--scene", "sphere", "--no-skip-set", "train.batch_rays=64",
+                          "--out", tmp_path / "b"), "--compare-dense")
+    assert not (tmp_path / "b").exists()
