@@ -64,7 +64,8 @@ def profile_tables(fn, device: torch.device, rows: int = 30, cpu_rows: int = 20)
 
 @torch.no_grad()
 def time_render(trainer, split_name: str = "test", mode: str = "accelerated", max_views: int = 0) -> dict:
-    """Render a split with the accelerated path or the dense reference; time it after one warm-up view.
+    """Render a split with the accelerated path or the dense reference; time each view's render (rays,
+    march, decode, composite; not its PSNR) after one warm-up view.
 
     Returns psnr (mean over views), seconds (all timed views), ms_per_view, samples_per_ray,
     rays_per_second and views.
@@ -85,15 +86,16 @@ def time_render(trainer, split_name: str = "test", mode: str = "accelerated", ma
         return out.rgb.reshape(cams.height, cams.width, 3), out.samples_per_ray
 
     render(0)  # warm-up: kernel loading and allocator growth stay out of the timing
-    psnrs, spr = [], []
-    _sync(dev)
-    start = time.perf_counter()
-    for i in range(n):
+    targets = [split.images[i].to(dev) for i in range(n)]
+    psnrs, spr, seconds = [], [], 0.0
+    for i in range(n):  # each view timed alone: the PSNR and the copy of its target are not rendering
+        _sync(dev)
+        start = time.perf_counter()
         img, samples = render(i)
-        psnrs.append(psnr(img, split.images[i].to(dev)))
+        _sync(dev)
+        seconds += time.perf_counter() - start
+        psnrs.append(psnr(img, targets[i]))
         spr.append(samples.mean())
-    _sync(dev)
-    seconds = time.perf_counter() - start
     rays = n * cams.width * cams.height
     result = {"psnr": float(torch.stack(psnrs).mean()), "seconds": seconds, "ms_per_view": 1e3 * seconds / n,
               "samples_per_ray": float(torch.stack(spr).mean()), "rays_per_second": rays / seconds, "views": n,
