@@ -84,7 +84,9 @@ class VoxelField(nn.Module):
 
     def _decode_density(self, feats: torch.Tensor, x: torch.Tensor):
         h = self.density_net(feats)
-        sigma = F.softplus(h[:, 0] + self.density_shift)
+        # density in float32 (float64 kept) when the MLP ran at lower precision under autocast
+        h0 = h[:, 0] if h.dtype == torch.float64 else h[:, 0].float()
+        sigma = F.softplus(h0 + self.density_shift)
         if self.fitted:  # the grid covers only the occupied box (fit_box): nothing lies outside it
             inside = ((x >= self.aabb[0].to(x)) & (x <= self.aabb[1].to(x))).all(-1)
             sigma = torch.where(inside, sigma, torch.zeros_like(sigma))

@@ -8,9 +8,11 @@ from .ops import composite
 from .reference import live_samples, uniform_samples
 from .types import RenderOutput
 
+MLP_DTYPES = {"float32": None, "float16": torch.float16, "bfloat16": torch.bfloat16}  # None: no autocast
+
 
 def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.Tensor, step: float,
-                background=None, estimator=None, chunk: int | None = None) -> RenderOutput:
+                background=None, estimator=None, chunk: int | None = None, mlp_dtype: str = "float32") -> RenderOutput:
     """Render rays [R, 3] through `field` (query(x, d) -> sigma, rgb); directions are normalised first.
 
     With `estimator=None` every ray is marched uniformly across the box at `step` (the same samples as
@@ -18,22 +20,27 @@ def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.T
     `estimator.sample(field, rays_o, rays_d, step)` -> packed (ray_indices, t_start, t_end) sorted by ray,
     possibly padded with samples of a dummy ray index R. Without grad, a field with decode/color and an
     estimator with sample_decoded reuse the early-termination pass's density and decode only the colour.
-    `chunk` splits large batches (evaluation); training passes None.
+    `chunk` splits large batches (evaluation); training passes None. mlp_dtype (a key of MLP_DTYPES)
+    runs that rendering path's decoder MLPs under autocast at lower precision; density stays float32.
     """
     rays_d = unit_directions(rays_d)
     if chunk is not None and rays_o.shape[0] > chunk:
         bgs = [background if background is None or background.dim() == 1 else background[s:s + chunk]
                for s in range(0, rays_o.shape[0], chunk)]
         return RenderOutput.cat([
-            render_rays(field, rays_o[s:s + chunk], rays_d[s:s + chunk], aabb, step, bg, estimator)
+            render_rays(field, rays_o[s:s + chunk], rays_d[s:s + chunk], aabb, step, bg, estimator,
+                        mlp_dtype=mlp_dtype)
             for s, bg in zip(range(0, rays_o.shape[0], chunk), bgs)])
     n = rays_o.shape[0]
     if estimator is not None and not torch.is_grad_enabled() and hasattr(field, "decode") \
             and hasattr(estimator, "sample_decoded"):
         # rendering: the early-termination pass has decoded the density of every kept sample already
-        idx, t0, t1, sigma, geo = estimator.sample_decoded(field, rays_o, rays_d, step)
-        idx = idx.long()
-        sigma, rgb = sigma.to(rays_o.dtype), field.color(geo, rays_d[idx]).to(rays_o.dtype)
+        low = MLP_DTYPES[mlp_dtype]
+        with torch.autocast(rays_o.device.type, dtype=low, enabled=low is not None):
+            idx, t0, t1, sigma, geo = estimator.sample_decoded(field, rays_o, rays_d, step)
+            idx = idx.long()
+            rgb = field.color(geo, rays_d[idx])
+        sigma, rgb = sigma.to(rays_o.dtype), rgb.to(rays_o.dtype)
     else:
         rays_o, rays_d, idx, t0, t1 = packed_samples(field, rays_o, rays_d, aabb, step, estimator)
         mid = 0.5 * (t0 + t1)

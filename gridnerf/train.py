@@ -317,7 +317,7 @@ class Trainer:
                            cams.height)
         self.field.eval()
         out = render_rays(self.field, o, d, self.aabb, self.eval_step_size, self.background, self.estimator,
-                          chunk=self.cfg.render.chunk)
+                          chunk=self.cfg.render.chunk, mlp_dtype=self.cfg.render.mlp_dtype)
         return out.rgb.reshape(cams.height, cams.width, 3), out
 
     @torch.no_grad()

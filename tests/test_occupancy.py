@@ -370,5 +370,11 @@ def test_trained_field_accelerated_matches_dense():
         assert float(psnr(fast, dense)) >= 45.0
         assert abs(float(psnr(fast, gt)) - float(psnr(dense, gt))) <= 0.1
         assert float(psnr(dense, gt)) > 30.0  # the field did learn the scene
+        for dtype, floor in (("float16", 45.0), ("bfloat16", 35.0)):  # render.mlp_dtype: MLPs under autocast
+            trainer.cfg.render.mlp_dtype = dtype
+            low, _ = trainer.render_view(scene.test, i)
+            trainer.cfg.render.mlp_dtype = "float32"
+            assert low.dtype == fast.dtype and float(psnr(low, fast)) >= floor, dtype  # the same samples
+            assert abs(float(psnr(low, gt)) - float(psnr(fast, gt))) <= 0.01, dtype
     stats = est.sample_stats()
     assert stats["skipped_fraction"] > 0.25
