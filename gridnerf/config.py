@@ -36,6 +36,7 @@ class RenderConfig:
     train_step_divisions: int = 0    # 0 = same as step_divisions; coarser steps train faster
     train_jitter: bool = False       # training rays start a random fraction of a step back (stratified samples)
     early_stop_eps: float = 1e-4     # stop a ray once transmittance falls below this
+    round_samples: int = 16          # rendering marches in rounds (this many samples a ray, doubling): opaque rays stop early; 0 = one pass
     mlp_dtype: str = "float32"       # the decoder MLPs' precision when rendering (float16/bfloat16: autocast; training stays fp32)
     chunk: int = 1 << 15             # rays per chunk at evaluation
 

@@ -21,6 +21,8 @@ from .ops import _alloc, launch
 from .reference import sanitize_optical_depth, segment_offsets
 from .twins_occupancy import build_bitfield_torch, unpack_bits_torch
 
+ROUND_GROWTH = 2  # each rendering round takes this many times the samples a ray of the one before
+
 UNSEEN = -1.0  # density of a cell no training camera sees: never updated, never occupied
 _EVAL_CHUNK = 1 << 18  # points per density_fn call in update()
 
@@ -92,7 +94,8 @@ def build_bitfield(density: torch.Tensor, threshold: torch.Tensor, n_levels: int
     return bits
 
 
-def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | None = None):
+def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | None = None,
+          k_from: torch.Tensor | None = None, limit: int = 0, with_resume: bool = False):
     """Skipping march through the occupancy bitfield (one Warp thread per ray, count then write pass).
 
     rays_o, rays_d: [R, 3] (float32 or float64); aabb: [2, 3] grid box; bitfield: [bytes] uint8 of every
@@ -101,15 +104,22 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
     Returns (ray_indices [S] int32, t_start [S], t_end [S], demand [] int64 = samples before truncation).
     capacity None: S is the exact total (one host sync). capacity int: S = capacity and no host sync; samples
     past it are dropped and unused slots get ray index R (a dummy ray) and t_start = t_end = 0.
+    Rounds (rendering): k_from [R] int32 starts ray r's march at sample k_from[r] (-1: at the box), and
+    limit > 0 takes at most that many samples a ray; with_resume adds resume [R] int32 to the result, the
+    k of each ray's first sample left out by the limit (-1: none left), the next round's k_from.
     """
     n, dev, dt = rays_o.shape[0], rays_o.device, rays_o.dtype
     rays_o = rays_o.contiguous()
     rays_d = rays_d.to(dt).contiguous()
     aabb = aabb.to(dt).contiguous()
-    head = [rays_o, rays_d, aabb, bitfield.contiguous(), levels, levels.shape[0], _scalar(step, dt)]
+    if k_from is None:
+        k_from = torch.full((n,), -1, dtype=torch.int32, device=dev)
+    head = [rays_o, rays_d, aabb, bitfield.contiguous(), levels, levels.shape[0], _scalar(step, dt),
+            k_from.int().contiguous(), int(limit)]
     counts = _alloc((n,), rays_o, torch.int32)
+    resume = _alloc((n,), rays_o, torch.int32)
     if n:
-        launch(march_kernels.march_count, n, head, [counts], dev)
+        launch(march_kernels.march_count, n, head, [counts, resume], dev)
     csum = torch.cumsum(counts, 0, dtype=torch.int64)
     demand = csum[-1] if n else torch.zeros((), dtype=torch.int64, device=dev)
     if capacity is None:
@@ -124,6 +134,8 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
     offsets = torch.clamp(csum - counts, max=capacity).to(torch.int32)
     if n:
         launch(march_kernels.march_write, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
+    if with_resume:
+        return ray_indices, t_start, t_end, demand, resume
     return ray_indices, t_start, t_end, demand
 
 
@@ -155,7 +167,7 @@ class OccupancyGrid(nn.Module):
     def __init__(self, aabb: torch.Tensor, resolution=128, levels: int = 4, step: float | None = None,
                  update_every: int = 16, warmup_steps: int = 256, decay: float = 0.95, threshold: float = 0.01,
                  tighten_box: bool = False, max_samples: int = 1 << 18, early_stop_eps: float = 1e-4,
-                 seed: int = 0, tighten_step: int = 0):
+                 seed: int = 0, tighten_step: int = 0, round_samples: int = 0):
         super().__init__()
         aabb = aabb.detach().float().clone()
         res = _as_res(resolution)
@@ -169,6 +181,7 @@ class OccupancyGrid(nn.Module):
         self.tighten_step = tighten_step  # tighten at the first update past warm-up and this step
         self.max_samples = max_samples
         self.early_stop_eps = early_stop_eps
+        self.round_samples = round_samples  # rendering marches in rounds of this many samples a ray (0: one pass)
         self.seed = seed
         self.register_buffer("scene_aabb", aabb)
         self.register_buffer("aabb", aabb.clone())
@@ -189,10 +202,12 @@ class OccupancyGrid(nn.Module):
         self._stats = None  # rendering sample counters: off until reset_stats() starts them
 
     @classmethod
-    def from_config(cls, cfg, aabb: torch.Tensor, step: float, early_stop_eps: float = 1e-4, seed: int = 0):
+    def from_config(cls, cfg, aabb: torch.Tensor, step: float, early_stop_eps: float = 1e-4, seed: int = 0,
+                    round_samples: int = 0):
         """From an OccupancyConfig; `step` is the marching step the threshold refers to."""
         return cls(aabb, cfg.resolution, cfg.levels, step, cfg.update_every, cfg.warmup_steps, cfg.decay,
-                   cfg.threshold, cfg.tighten_box, cfg.max_samples, early_stop_eps, seed, cfg.tighten_step)
+                   cfg.threshold, cfg.tighten_box, cfg.max_samples, early_stop_eps, seed, cfg.tighten_step,
+                   round_samples)
 
     @property
     def resolution(self) -> tuple[int, int, int]:
@@ -388,6 +403,10 @@ class OccupancyGrid(nn.Module):
         return self._render_samples(field, rays_o, rays_d, step, decode=True)
 
     def _render_samples(self, field, rays_o: torch.Tensor, rays_d: torch.Tensor, step: float, decode: bool):
+        if self.round_samples > 0 and self.early_stop_eps > 0:
+            ray_idx, t0, t1, sigma, geo, marched = self._render_rounds(field, rays_o, rays_d, step, decode)
+            self._count(rays_o, rays_d, step, marched, t0.shape[0])
+            return ray_idx, t0, t1, sigma, geo
         ray_idx, t0, t1, _ = march(rays_o, rays_d, self.aabb.to(rays_o), self.bitfield, self.levels, step)
         marched = t0.shape[0]
         sigma = geo = None
@@ -405,14 +424,55 @@ class OccupancyGrid(nn.Module):
                 ray_idx, t0, t1 = ray_idx[kept], t0[kept], t1[kept]
                 if decode:
                     sigma, geo = sigma[kept], geo[kept]
+        self._count(rays_o, rays_d, step, marched, t0.shape[0])
+        return ray_idx, t0, t1, sigma, geo
+
+    def _render_rounds(self, field, rays_o: torch.Tensor, rays_d: torch.Tensor, step: float, decode: bool):
+        """The early-terminated samples of _render_samples, marched in rounds so that a ray stops being
+        marched (and decoded) once it is opaque: round i takes at most round_samples * ROUND_GROWTH^i
+        samples of each ray still live, from where its last round stopped; a ray leaves once its
+        transmittance is below early_stop_eps or its samples are used up. The kept samples are the one-pass
+        ones (the same transmittance rule, accumulated across rounds in float64), sorted by ray (a stable
+        sort: rounds come in t order). Three host syncs a round (the sizes of the march, of the kept samples
+        and of the live rays). -> (ray_idx, t0, t1, sigma, geo (None unless decode), marched)."""
+        n, dev = rays_o.shape[0], rays_o.device
+        aabb = self.aabb.to(rays_o)
+        live = torch.arange(n, device=dev)
+        k_from = torch.full((n,), -1, dtype=torch.int32, device=dev)
+        optical = torch.zeros(n, dtype=torch.float64, device=dev)  # of the live rays' samples so far
+        parts, marched, limit = [], 0, self.round_samples
+        while live.shape[0]:
+            o, d = rays_o[live], rays_d[live]
+            idx, t0, t1, _, resume = march(o, d, aabb, self.bitfield, self.levels, step, k_from=k_from, limit=limit,
+                                           with_resume=True)
+            marched += t0.shape[0]
+            x = o[idx.long()] + (0.5 * (t0 + t1))[:, None] * d[idx.long()]
+            sigma, geo = field.decode(x) if decode else (field.density(x), None)
+            tau = sanitize_optical_depth(sigma.to(t0.dtype), t1 - t0).double()
+            csum = torch.cumsum(tau, 0)
+            seg = torch.cat([csum.new_zeros(1), csum])[segment_offsets(idx, live.shape[0])]  # [live + 1]
+            before = optical[idx.long()] + torch.clamp(csum - tau - seg[:-1][idx.long()], min=0.0)
+            kept = (torch.exp(-before) >= self.early_stop_eps).nonzero().squeeze(1)
+            parts.append((live[idx[kept].long()], t0[kept], t1[kept], sigma[kept], geo[kept] if decode else None))
+            optical = optical + (seg[1:] - seg[:-1])
+            going = ((resume >= 0) & (torch.exp(-optical) >= self.early_stop_eps)).nonzero().squeeze(1)
+            live, k_from, optical = live[going], resume[going], optical[going]
+            limit *= ROUND_GROWTH
+        ray_idx = torch.cat([p[0] for p in parts])
+        order = torch.sort(ray_idx, stable=True).indices
+        t0, t1, sigma = (torch.cat([p[i] for p in parts])[order] for i in (1, 2, 3))
+        geo = torch.cat([p[4] for p in parts])[order] if decode else None
+        return ray_idx[order].int(), t0, t1, sigma, geo, marched
+
+    def _count(self, rays_o, rays_d, step: float, marched: int, rendered: int) -> None:
+        """Add a rendering chunk to the sample counters (when reset_stats() started them)."""
         if self._stats is not None:
             near, far = ray_aabb_intersect(rays_o, rays_d, self.scene_aabb.to(rays_o))
             box = torch.where(far > near, torch.ceil(far / step - 0.5) - torch.ceil(near / step - 0.5), 0.0).sum()
             self._stats["rays"] += rays_o.shape[0]
             self._stats["box_samples"] = self._stats["box_samples"] + box  # a device sum: read in sample_stats()
             self._stats["marched_samples"] += marched
-            self._stats["rendered_samples"] += t0.shape[0]
-        return ray_idx, t0, t1, sigma, geo
+            self._stats["rendered_samples"] += rendered
 
     def reset_stats(self, enabled: bool = True) -> None:
         """Start (or restart) counting the rendering samples; enabled=False stops. Counting is off until

@@ -84,7 +84,8 @@ class Trainer:
         self.estimator = self.budget = None
         if cfg.occupancy.enabled:
             self.estimator = OccupancyGrid.from_config(cfg.occupancy, self.aabb, self.eval_step_size,
-                                                       rc.early_stop_eps, cfg.train.seed).to(self.device)
+                                                       rc.early_stop_eps, cfg.train.seed,
+                                                       rc.round_samples).to(self.device)
             self.estimator.mark_invisible(self.c2w, self.intrinsics, self.width, self.height)
             self.budget = SampleBudget(cfg.occupancy.max_samples, cfg.train.batch_rays)
         self.global_step = 0

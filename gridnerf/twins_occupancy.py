@@ -65,10 +65,12 @@ def cell_of_points_torch(x: torch.Tensor, aabb: torch.Tensor, res) -> torch.Tens
     return torch.floor(torch.minimum(torch.clamp(u, min=0.0), r - 1)).long()
 
 
-def march_torch(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | None = None):
+def march_torch(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | None = None,
+                k_from: torch.Tensor | None = None, limit: int = 0, with_resume: bool = False):
     """Twin of `occupancy.march` by brute force: all dense samples on the grid box, kept where the cell of
-    the midpoint is occupied (level 0 only; the coarser levels are an acceleration and change nothing).
-    Returns (ray_indices [S] int32, t_start, t_end [S], demand [] int64)."""
+    the midpoint is occupied (level 0 only; the coarser levels are an acceleration and change nothing);
+    rounds by selecting from them (k >= k_from[r], the first `limit` a ray, resume = the next one's k).
+    Returns (ray_indices [S] int32, t_start, t_end [S], demand [] int64[, resume [R] int32])."""
     from .reference import uniform_samples
 
     rx, ry, rz = (int(v) for v in levels[0, :3].tolist())
@@ -81,10 +83,26 @@ def march_torch(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: i
     live = t1 > t0  # dead slots may sit at t = inf (rays missing the box): never index with them
     keep = live & occ[torch.where(live, (c[:, 0] * ry + c[:, 1]) * rz + c[:, 2], 0)]
     ray_idx, t0, t1 = ray_idx[keep].int(), t0[keep], t1[keep]
+    n = rays_o.shape[0]
+    resume = torch.full((n,), -1, dtype=torch.int32, device=rays_o.device)
+    if k_from is not None or limit > 0:
+        k = torch.round(t0 / step).long()
+        if k_from is not None:
+            after = k >= k_from.long()[ray_idx.long()]
+            ray_idx, t0, t1, k = ray_idx[after], t0[after], t1[after], k[after]
+        if limit > 0:
+            first = torch.searchsorted(ray_idx.contiguous(), torch.arange(n, device=ray_idx.device, dtype=ray_idx.dtype))
+            rank = torch.arange(ray_idx.shape[0], device=ray_idx.device) - first[ray_idx.long()]
+            nxt = rank == limit
+            resume[ray_idx[nxt].long()] = k[nxt].int()
+            take = rank < limit
+            ray_idx, t0, t1 = ray_idx[take], t0[take], t1[take]
     demand = torch.tensor(ray_idx.shape[0], dtype=torch.int64, device=rays_o.device)
+    if with_resume:
+        return ray_idx, t0, t1, demand, resume
     if capacity is None:
         return ray_idx, t0, t1, demand
-    n, s = rays_o.shape[0], min(ray_idx.shape[0], capacity)
+    s = min(ray_idx.shape[0], capacity)
     pad = capacity - s
     return (torch.cat([ray_idx[:s], ray_idx.new_full((pad,), n)]), torch.cat([t0[:s], t0.new_zeros(pad)]),
             torch.cat([t1[:s], t1.new_zeros(pad)]), demand)

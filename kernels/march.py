@@ -168,6 +168,13 @@ def _grid_frame(aabb: wp.array2d(dtype=Any), levels: wp.array2d(dtype=wp.int32))
     return lo, hi, cell, inv
 
 
+@wp.func
+def first_of_ray(k_from: wp.array(dtype=wp.int32), r: int, near: Any, step: Any):
+    """Where ray r's search starts: its first sample in the box, or k_from[r] when that lies further on
+    (a march resumed in rounds; -1 = from the start)."""
+    return wp.max(first_sample(near, step), k_from[r])
+
+
 @wp.kernel
 def march_count(
     rays_o: wp.array2d(dtype=Any),
@@ -177,19 +184,25 @@ def march_count(
     levels: wp.array2d(dtype=wp.int32),
     n_levels: int,
     step: Any,
+    k_from: wp.array(dtype=wp.int32),
+    limit: int,
     counts: wp.array(dtype=wp.int32),
+    resume: wp.array(dtype=wp.int32),
 ):
+    """counts[r]: ray r's samples from k_from[r] on, at most `limit` (<= 0: all); resume[r]: the k of its
+    first sample left out by the limit, -1 when none is left."""
     r = wp.tid()
     o = _ray(rays_o, r)
     d = _ray(rays_d, r)
     lo, hi, cell, inv = _grid_frame(aabb, levels)
     near, far = ray_box(o, d, lo, hi)
     n = int(0)
-    k = next_sample(first_sample(near, step), o, d, far, lo, cell, inv, step, bits, levels, n_levels)
-    while k >= 0:
+    k = next_sample(first_of_ray(k_from, r, near, step), o, d, far, lo, cell, inv, step, bits, levels, n_levels)
+    while k >= 0 and (limit <= 0 or n < limit):
         n += 1
         k = next_sample(k + 1, o, d, far, lo, cell, inv, step, bits, levels, n_levels)
     counts[r] = n
+    resume[r] = k
 
 
 @wp.kernel
@@ -201,21 +214,27 @@ def march_write(
     levels: wp.array2d(dtype=wp.int32),
     n_levels: int,
     step: Any,
+    k_from: wp.array(dtype=wp.int32),
+    limit: int,
     offsets: wp.array(dtype=wp.int32),
     capacity: int,
     ray_indices: wp.array(dtype=wp.int32),
     t_start: wp.array(dtype=Any),
     t_end: wp.array(dtype=Any),
 ):
-    """Ray r writes its samples from slot offsets[r] on; slots at or past `capacity` are dropped."""
+    """Ray r writes its samples (march_count's: from k_from[r], at most `limit`) from slot offsets[r] on;
+    slots at or past `capacity` are dropped."""
     r = wp.tid()
     o = _ray(rays_o, r)
     d = _ray(rays_d, r)
     lo, hi, cell, inv = _grid_frame(aabb, levels)
     near, far = ray_box(o, d, lo, hi)
     s = offsets[r]
-    k = next_sample(first_sample(near, step), o, d, far, lo, cell, inv, step, bits, levels, n_levels)
-    while k >= 0 and s < capacity:
+    end = capacity
+    if limit > 0:
+        end = wp.min(capacity, s + limit)
+    k = next_sample(first_of_ray(k_from, r, near, step), o, d, far, lo, cell, inv, step, bits, levels, n_levels)
+    while k >= 0 and s < end:
         ray_indices[s] = r
         t_start[s] = type(step)(float(k)) * step
         t_end[s] = type(step)(float(k + 1)) * step

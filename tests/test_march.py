@@ -335,3 +335,43 @@ def test_training_buffer_renders_like_exact_samples(device):
     dense = render_rays_dense(ref_field, o, d, AABB.to(device), step, bg)
     dense.rgb.sum().backward()
     torch.testing.assert_close(field.grid.grad, ref_field.grid.grad, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("limit", [1, 3, 16])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_march_in_rounds_matches_twin_and_chains_to_the_whole_march(device, limit, dtype):
+    """k_from / limit / resume (rendering in rounds): each round equals the twin's selection (poisoned
+    outputs, so every count, resume and slot is written), and rounds chained by resume give exactly the
+    one-pass march's samples, ray by ray."""
+    gen = torch.Generator().manual_seed(limit)
+    res, levels = (16, 16, 16), 5
+    bits, table, _ = occupancy_grid(res, levels, device, gen)
+    o, d = random_rays(300, gen, AABB, dtype)
+    o, d, aabb = o.to(device), d.to(device), AABB.to(dtype).to(device)
+    step = 0.0173
+    whole = march(o, d, aabb, bits, table, step)
+    # the twin's samples equal the kernel's unless a midpoint ties on a cell face (see above): then only
+    # the chain is checked
+    exact = torch.equal(whole[0], reference.march_torch(o, d, aabb, bits, table, step)[0])
+    k_from = torch.full((300,), -1, dtype=torch.int32, device=device)
+    live = torch.arange(300, device=device)
+    got = []
+    for _ in range(400):
+        with ops.poisoned_outputs():
+            idx, t0, t1, demand, resume = march(o[live], d[live], aabb, bits, table, step, k_from=k_from,
+                                                limit=limit, with_resume=True)
+        twin = reference.march_torch(o[live], d[live], aabb, bits, table, step, k_from=k_from, limit=limit,
+                                     with_resume=True)
+        for a, b in zip((idx, t0, t1, demand, resume), twin):
+            assert torch.equal(a, b) or not exact
+        assert (torch.bincount(idx.long(), minlength=live.shape[0]) <= limit).all()
+        got.append((live[idx.long()], t0))
+        more = resume >= 0
+        if not more.any():
+            break
+        live, k_from = live[more], resume[more]
+    rays = torch.cat([g[0] for g in got])
+    ts = torch.cat([g[1] for g in got])
+    order = torch.sort(rays, stable=True).indices  # rounds come in t order within each ray
+    assert torch.equal(rays[order].int(), whole[0]) and torch.equal(ts[order], whole[1])
+    assert len(got) > 1

@@ -378,3 +378,41 @@ def test_trained_field_accelerated_matches_dense():
             assert abs(float(psnr(low, gt)) - float(psnr(fast, gt))) <= 0.01, dtype
     stats = est.sample_stats()
     assert stats["skipped_fraction"] > 0.25
+
+
+@pytest.mark.parametrize("round_samples", [1, 2, 4])
+def test_rendering_in_rounds_keeps_the_one_pass_samples(round_samples):
+    """render.round_samples: marching in rounds keeps exactly the one-pass early-terminated samples (and so
+    renders the same image), while marching fewer samples: opaque rays stop being marched."""
+    scene = make_procedural_scene("spheres", resolution=24, n_train=12, n_test=2)
+    cfg = small_config(resolution=32, update_every=8, warmup_steps=32, max_samples=1 << 15)
+    cfg.render.step_divisions = 96
+    cfg.train.steps = 120
+    trainer = Trainer(cfg, scene)
+    trainer.train()
+    est = trainer.estimator
+    trainer.field.density_shift += 6.0  # a briefly trained field is rarely opaque: make it so
+    est.early_stop_eps = 1e-2
+    cams = scene.test.cameras
+    o, d = camera_rays(cams.c2w[0], cams.intrinsics[0], cams.width, cams.height)
+    from gridnerf.data.rays import unit_directions
+
+    d = unit_directions(d)
+    counts = {}
+    outs = {}
+    for rounds in (0, round_samples):
+        est.round_samples = rounds
+        est.reset_stats()
+        with torch.no_grad():
+            outs[rounds] = est.sample_decoded(trainer.field, o, d, trainer.eval_step_size)
+            counts[rounds] = est.sample_stats()
+            image = render_rays(trainer.field, o, d, trainer.aabb, trainer.eval_step_size, trainer.background, est)
+        outs[rounds] = outs[rounds] + (image.rgb,)
+    one, rounds = outs[0], outs[round_samples]
+    for a, b in zip(one[:3], rounds[:3]):  # ray indices, t_start, t_end: the same samples, in the same order
+        assert torch.equal(a, b)
+    for a, b in zip(one[3:], rounds[3:]):  # sigma, geometry features, image: up to batch-size rounding
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    assert counts[round_samples]["rendered_samples"] == counts[0]["rendered_samples"]
+    assert counts[0]["terminated_fraction"] > 0.2  # the scene has opaque rays to stop
+    assert counts[round_samples]["marched_samples"] < counts[0]["marched_samples"]
