@@ -8,7 +8,8 @@
 # space-separated NAME:K=V;K=V variants of SWEEP_VARIANTS; PROFILE_STEPS=0 skips the profile) and
 # "profile" (benchmarks/profile_render.py on the nerv part's run, or on PROFILE_RUN), "render" (`gridnerf
 # bench --run` on that run: accelerated against dense rendering, no training), "probe" (benchmarks/graph_probe.py:
-# which part of the step breaks a CUDA-graph capture, and where). PACK=1 tars $OUT into one file.
+# which part of the step breaks a CUDA-graph capture, and where), "run" (a plain 40 s lego run into
+# /tmp/run_vis for render/profile, when the nerv part is not run). PACK=1 tars $OUT into one file.
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
 OUT=${OUT:-/tmp/out}
@@ -46,13 +47,20 @@ if [[ " $PARTS " == *" graph "* ]]; then
     --eval-views 10 --profile "${PROFILE_STEPS:-20}" "${variants[@]}" --out "$OUT/graph_sweep.json" \
     2>&1 | grep -v Warning | grep "^\[" | cut -c1-400
 fi
+if [[ " $PARTS " == *" run "* ]]; then  # a plain lego run for the render and profile parts (no head)
+  timeout "${RUN_S:-90}" python3 -P -m gridnerf train --config lego --data /tmp/lego_400 --device cuda \
+    --max-seconds "${RUN_TRAIN_S:-40}" --no-progress --out /tmp/run_vis ${RUN_SET:-} > "$OUT/train_run.log" 2>&1
+  tail -2 "$OUT/train_run.log"
+fi
 if [[ " $PARTS " == *" render "* ]]; then  # accelerated vs dense rendering of the nerv part's run (no training)
   timeout "${RENDER_S:-90}" python3 -P -m gridnerf bench --run "${PROFILE_RUN:-/tmp/run_vis}" --compare-dense \
     --render-views 10 --dense-views "${DENSE_VIEWS:-4}" --compare-views 2 --budgets 1 --out "$OUT/render" 2>&1 | tail -3
 fi
 if [[ " $PARTS " == *" profile "* ]]; then
-  timeout "${PROFILE_S:-60}" python3 -P benchmarks/profile_render.py --run "${PROFILE_RUN:-/tmp/run_vis}" --views 3 \
-    --out "$OUT/render_profile.json" 2>&1 | head -30
+  timeout "${PROFILE_S:-90}" python3 -P benchmarks/profile_render.py --run "${PROFILE_RUN:-/tmp/run_vis}" --views 3 \
+    --variant onepass:round_samples=0 --variant half:mlp_dtype=float16 --variant rounds8:round_samples=8 \
+    --variant onepass_half:round_samples=0\;mlp_dtype=float16 --out "$OUT/render_profile.json" 2>&1 \
+    | grep -v Warning | grep -v "^-\|^ " | head -12
 fi
 if [ -n "${PACK:-}" ]; then  # one archive: a call brings back at most 8 files
   tar czf /tmp/gpu_out.tgz -C "$OUT" . && find "$OUT" -mindepth 1 -delete && mv /tmp/gpu_out.tgz "$OUT/"

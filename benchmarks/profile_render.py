@@ -2,7 +2,10 @@
 torch.profiler trace of a few views (GPU and CPU tables) and the synchronising calls CUDA's sync debug
 mode reports while rendering.
 
-    python3 -P benchmarks/profile_render.py --run RUN --views 3 [--chunk N] --out $OUT/render_profile.json
+    python3 -P benchmarks/profile_render.py --run RUN --views 3 [--chunk N] [--variant NAME:KEY=V;...] \
+        --out $OUT/render_profile.json
+
+--variant times the same views with other render settings (rounds, MLP precision, chunk) on the same run.
 """
 from __future__ import annotations
 
@@ -20,10 +23,20 @@ def main(argv=None) -> int:
     ap.add_argument("--views", type=int, default=3, help="test views to time and trace")
     ap.add_argument("--chunk", type=int, default=0, help="rays per render chunk (0: the run's render.chunk)")
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VALUE;KEY=VALUE",
+                    help="also time the views with these render settings (keys: round_samples, mlp_dtype, "
+                         "chunk), e.g. 'onepass:round_samples=0' or 'half:mlp_dtype=float16'")
     ap.add_argument("--out", metavar="FILE.json")
     args = ap.parse_args(argv)
     if args.views < 1 or args.chunk < 0:
         ap.error("--views must be >= 1 and --chunk >= 0")
+    variants = []
+    for spec in args.variant:
+        name, _, sets = spec.partition(":")
+        pairs = [kv.split("=", 1) for kv in sets.split(";") if kv]
+        if not name or any(len(kv) != 2 or kv[0] not in RENDER_KEYS for kv in pairs):
+            ap.error(f"--variant {spec!r}: expected NAME:KEY=VALUE;... with keys {', '.join(RENDER_KEYS)}")
+        variants.append((name, {k: RENDER_KEYS[k](v) for k, v in pairs}))
 
     from gridnerf.bench import profile_tables, synchronising_calls
     from gridnerf.cli import load_run
@@ -57,9 +70,56 @@ def main(argv=None) -> int:
               "table": table, "cpu_table": cpu_table}
     print(f"{ms:.2f} ms/view over {n} views (chunk {result['chunk']}), {len(syncs)} syncs in one view")
     print(result["table"])
+    result["variants"] = {}
+    for name, settings in [("as_run", {})] + variants:
+        result["variants"][name] = row = time_views(trainer, split, n, settings, sync)
+        print(f"[{name}] {settings}: {row['ms_per_view']:.2f} ms/view, {row['psnr']:.3f} dB, "
+              f"{row['marched_per_ray']:.2f} marched / {row['kept_per_ray']:.2f} kept samples a ray", flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=2))
     return 0
+
+
+RENDER_KEYS = {"round_samples": int, "mlp_dtype": str, "chunk": int}
+
+
+def time_views(trainer, split, n: int, settings: dict, sync) -> dict:
+    """ms per view (each view synchronised alone, after a warm-up view), mean PSNR and the sample counts
+    of `n` views rendered with `settings` (RENDER_KEYS) in place of the run's; the run's are restored."""
+    from gridnerf.metrics import psnr
+
+    rc, est = trainer.cfg.render, trainer.estimator
+    saved = {k: getattr(rc, k) for k in settings}
+    try:
+        for k, v in settings.items():
+            setattr(rc, k, v)
+        if est is not None:
+            est.round_samples = rc.round_samples
+        targets = [split.images[i].to(trainer.device) for i in range(n)]
+        trainer.render_view(split, 0)
+        seconds, psnrs = 0.0, []
+        for i in range(n):
+            sync()
+            start = time.perf_counter()
+            img, _ = trainer.render_view(split, i)
+            sync()
+            seconds += time.perf_counter() - start
+            psnrs.append(float(psnr(img, targets[i])))
+        row = {"ms_per_view": 1e3 * seconds / n, "psnr": sum(psnrs) / n, "marched_per_ray": float("nan"),
+               "kept_per_ray": float("nan")}
+        if est is not None:
+            est.reset_stats()
+            trainer.render_view(split, 0)
+            stats = est.sample_stats()
+            est.reset_stats(enabled=False)
+            row["marched_per_ray"] = stats["marched_samples"] / max(1, stats["rays"])
+            row["kept_per_ray"] = stats["rendered_samples"] / max(1, stats["rays"])
+        return row
+    finally:
+        for k, v in saved.items():
+            setattr(rc, k, v)
+        if est is not None:
+            est.round_samples = rc.round_samples
 
 
 if __name__ == "__main__":
