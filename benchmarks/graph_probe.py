@@ -51,7 +51,7 @@ def where(err: BaseException, frames: int = 6) -> list[str]:
 def capture(trainer: Trainer, fn, mode: str = "global") -> dict:
     """Warm fn up on a side stream, capture it, replay once: {'ok': True} or the failure's chain and place."""
     main = torch.cuda.current_stream()
-    side = torch.cuda.Stream()
+    side = trainer.step_graph._stream or torch.cuda.Stream()  # the stream its eager steps ran on
     side.wait_stream(main)
     try:
         with torch.cuda.stream(side):

@@ -89,7 +89,7 @@ class StepGraph:
             if self._may_capture(n_rays):
                 return self._capture(n_rays, capacity)
             self.eager_steps += 1
-            return t._device_step(n_rays)
+            return self._eager(n_rays)
         est = t.estimator
         if est.bitfield is not self._bitfield:  # an occupancy update built a new one
             self._bitfield.copy_(est.bitfield)
@@ -101,6 +101,25 @@ class StepGraph:
         est.demand = self._demand
         return o, d, out, loss.clone()
 
+    def _eager(self, n_rays: int):
+        """One eager device step on the capture stream. Autograd keeps each parameter's AccumulateGrad node
+        alive across steps, tied to the stream it was made on; one made on the legacy default stream makes
+        the captured backward sync with that stream, which a capture refuses ("operation would make the
+        legacy stream depend on a capturing blocking stream", the failure of the first H100 runs)."""
+        t = self.trainer
+        main = torch.cuda.current_stream(t.device)
+        if self._stream is None:
+            self._stream = torch.cuda.Stream(t.device)
+        side = self._stream
+        side.wait_stream(main)
+        with torch.cuda.stream(side):
+            result = t._device_step(n_rays)
+        main.wait_stream(side)
+        o, d, out, loss = result
+        for x in (o, d, out.rgb, out.opacity, out.depth, out.samples_per_ray, loss, t.estimator.demand):
+            x.record_stream(main)  # side-stream blocks, read on the main stream from here on
+        return result
+
     def _capture(self, n_rays: int, capacity: int):
         """One eager step on a side stream (a real step, and the capture's warm-up), then record the next."""
         t = self.trainer
@@ -108,18 +127,9 @@ class StepGraph:
         granule = t.budget.granule
         cap = int(min(t.budget.max_samples, granule * math.ceil(GRAPH_HEADROOM * capacity / granule)))
         est.capacity = cap
-        main = torch.cuda.current_stream(t.device)
-        if self._stream is None:
-            self._stream = torch.cuda.Stream(t.device)
-        side = self._stream  # warm up on the stream the graph is captured on (Warp's stream cache, cuBLAS)
-        side.wait_stream(main)
-        with torch.cuda.stream(side):
-            result = t._device_step(n_rays)
-        main.wait_stream(side)
+        result = self._eager(n_rays)  # also the capture's warm-up, on the stream it is captured on
+        main, side = torch.cuda.current_stream(t.device), self._stream
         eager_demand = est.demand
-        o, d, out, loss = result
-        for x in (o, d, out.rgb, out.opacity, out.depth, out.samples_per_ray, loss, eager_demand):
-            x.record_stream(main)  # side-stream blocks, read on the main stream from here on
         self.captures += 1
         graph = torch.cuda.CUDAGraph()
         try:
