@@ -26,7 +26,7 @@ SHORT_CPU = ["--set", "scene.downscale=4", "--set", "field.resolution=96", "--se
              "--set", "render.train_step_divisions=128", "--set", "occupancy.resolution=64",
              "--set", "occupancy.warmup_steps=64", "--set", "occupancy.max_samples=65536",
              "--set", "train.steps=800", "--set", "train.batch_rays=2048", "--set", "train.device=cpu",
-             "--set", "train.max_seconds=900"]
+             "--set", "render.mlp_dtype=float32", "--set", "train.max_seconds=900"]
 
 SHORT_CPU_THRESHOLD = 5.0
 

@@ -58,8 +58,8 @@ if [[ " $PARTS " == *" render "* ]]; then  # accelerated vs dense rendering of t
 fi
 if [[ " $PARTS " == *" profile "* ]]; then
   timeout "${PROFILE_S:-90}" python3 -P benchmarks/profile_render.py --run "${PROFILE_RUN:-/tmp/run_vis}" --views 3 \
-    --variant onepass:round_samples=0 --variant half:mlp_dtype=float16 --variant rounds8:round_samples=8 \
-    --variant onepass_half:round_samples=0\;mlp_dtype=float16 --out "$OUT/render_profile.json" 2>&1 \
+    --variant fp32:mlp_dtype=float32 --variant fp16:mlp_dtype=float16 --variant rounds16:round_samples=16 \
+    --variant bf16:mlp_dtype=bfloat16 --out "$OUT/render_profile.json" 2>&1 \
     | grep -v Warning | grep -v "^-\|^ " | head -12
 fi
 if [ -n "${PACK:-}" ]; then  # one archive: a call brings back at most 8 files

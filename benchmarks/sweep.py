@@ -11,6 +11,7 @@ Each --variant is NAME:KEY=VALUE;KEY=VALUE (the keys of `gridnerf train --set`).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import time
 from pathlib import Path
@@ -96,6 +97,7 @@ def main(argv=None) -> int:
         result["variants"][name] = entry
         out.write_text(json.dumps(result, indent=2))
         del res
+        gc.collect()  # a trainer and its step graph refer to each other: free the variant before the next
         torch.cuda.empty_cache() if torch.cuda.is_available() else None
     return 0
 

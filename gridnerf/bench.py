@@ -6,6 +6,7 @@ Time-to-PSNR comes from one run evaluated at each budget (the clock is paused wh
 """
 from __future__ import annotations
 
+import gc
 import json
 import time
 from dataclasses import replace
@@ -235,6 +236,9 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
         bench["skipped_fraction"] = 1.0 - acc["samples_per_ray"] / max(dense["samples_per_ray"], 1e-9)
     save()
     del trainer  # free the first run's memory before the other variants train; its numbers are in `bench`
+    gc.collect()  # (a trainer and its step graph refer to each other)
+    if torch.cuda.is_available():
+        torch.cuda.empty_cache()
     for name, vcfg in pending:
         log(f"bench: training ({name}) for budgets {budgets} s")
         _train_curve(name, vcfg, scene, budgets, eval_views, bench, save, log)

@@ -36,7 +36,7 @@ class RenderConfig:
     train_step_divisions: int = 0    # 0 = same as step_divisions; coarser steps train faster
     train_jitter: bool = False       # training rays start a random fraction of a step back (stratified samples)
     early_stop_eps: float = 1e-4     # stop a ray once transmittance falls below this
-    round_samples: int = 16          # rendering marches in rounds (this many samples a ray, doubling): opaque rays stop early; 0 = one pass
+    round_samples: int = 0           # > 0: rendering marches in rounds of this many samples a ray (doubling), opaque rays stop early (CPU: ~10% faster; H100: 1.55x slower, sync-bound)
     mlp_dtype: str = "float32"       # the decoder MLPs' precision when rendering (float16/bfloat16: autocast; training stays fp32)
     chunk: int = 1 << 15             # rays per chunk at evaluation
 
@@ -68,7 +68,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"             # auto | cpu | cuda
     tf32: bool = True                # TensorFloat-32 matmuls for the MLPs on CUDA (Ampere and newer)
-    cuda_graph: bool = False         # replay the step as a CUDA graph once its shapes settle (CUDA only; not yet validated on a GPU)
+    cuda_graph: bool = False         # replay the step as a CUDA graph once its shapes settle (CUDA only; on in the lego preset)
     eval_every: int = 0              # 0 = only at the end
     log_every: int = 50
     checkpoint_every: int = 0        # 0 = only at the end

@@ -220,10 +220,9 @@ class OccupancyGrid(nn.Module):
 
     def cell_size(self) -> torch.Tensor:
         """[3] side lengths of a level-0 cell."""
-        # torch.full, not torch.tensor(resolution, device=...): a host-to-device copy would wait for the GPU
-        res = torch.full((3,), float(self.resolution[0]), device=self.aabb.device)
-        res[1], res[2] = float(self.resolution[1]), float(self.resolution[2])
-        return (self.aabb[1] - self.aabb[0]) / res
+        # from the device level table: a resolution built from host numbers (torch.tensor, or numbers
+        # written into a tensor) is a host-to-device copy, which waits for the GPU in every update
+        return (self.aabb[1] - self.aabb[0]) / self.levels[0, :3].to(self.aabb.dtype)
 
     def occupied(self, level: int = 0) -> torch.Tensor:
         """Occupancy of one level as a bool grid [rx, ry, rz]."""

@@ -297,6 +297,8 @@ class HostSyncGuard(TorchFunctionMode):
     def __torch_function__(self, func, types, args=(), kwargs=None):
         if func in self.REFUSED:
             raise AssertionError(f"host sync: {func.__name__}")
+        if func is torch.Tensor.__setitem__ and isinstance(args[2], (int, float, bool)):
+            raise AssertionError("host sync: a Python number written into a tensor (a host-to-device copy)")
         if func is torch.Tensor.__getitem__:
             index = args[1] if isinstance(args[1], tuple) else (args[1],)
             if any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in index):

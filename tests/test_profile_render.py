@@ -18,12 +18,12 @@ def test_profile_render_reports_time_and_trace(tmp_path, one_cli_thread):
     spec.loader.exec_module(mod)
     out = tmp_path / "profile.json"
     assert mod.main(["--run", str(run), "--views", "1", "--chunk", "300", "--device", "cpu", "--out", str(out),
-                     "--variant", "onepass:round_samples=0", "--variant", "half:mlp_dtype=bfloat16;chunk=200"]) == 0
+                     "--variant", "rounds:round_samples=2", "--variant", "half:mlp_dtype=bfloat16;chunk=200"]) == 0
     res = json.loads(out.read_text())
     rows = res["variants"]
-    assert set(rows) == {"as_run", "onepass", "half"}
-    assert rows["onepass"]["kept_per_ray"] == rows["as_run"]["kept_per_ray"]  # rounds keep the same samples
-    assert rows["onepass"]["marched_per_ray"] >= rows["as_run"]["marched_per_ray"]
+    assert set(rows) == {"as_run", "rounds", "half"}
+    assert rows["rounds"]["kept_per_ray"] == rows["as_run"]["kept_per_ray"]  # rounds keep the same samples
+    assert rows["rounds"]["marched_per_ray"] <= rows["as_run"]["marched_per_ray"]
     assert abs(rows["half"]["psnr"] - rows["as_run"]["psnr"]) < 0.05 and rows["half"]["ms_per_view"] > 0
     assert res["views"] == 1 and res["chunk"] == 300 and res["syncs"] == []
     assert math.isfinite(res["ms_per_view"]) and res["ms_per_view"] > 0
