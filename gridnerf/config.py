@@ -63,6 +63,7 @@ class TrainConfig:
     lr_grid: float = 0.05
     lr_mlp: float = 2e-3
     lr_decay: float = 0.1            # final lr as a fraction of the initial one (exponential)
+    grid_adam: str = "dense"         # dense | masked: the grid's Adam moves only the elements a step touched (DVGO)
     tv_weight: float = 0.0           # total variation of the latent grid (4 random vertices per ray a step)
     random_background: bool = False  # each training ray over its own random colour (needs alpha; as instant-ngp)
     seed: int = 0

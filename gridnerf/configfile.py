@@ -386,6 +386,7 @@ RULES: dict[str, tuple] = {
     "render.chunk": (_ge1, ">= 1"),
     "render.round_samples": (_ge0, ">= 0 (0 = one pass)"),
     "render.mlp_dtype": (lambda v: v in ("float32", "float16", "bfloat16"), "float32, float16 or bfloat16"),
+    "train.grid_adam": (lambda v: v in ("dense", "masked"), "dense or masked"),
     "occupancy.resolution": (_ge2, ">= 2"),
     "occupancy.levels": (_ge1, ">= 1"),
     "occupancy.update_every": (_ge1, ">= 1"),

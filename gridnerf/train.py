@@ -17,6 +17,7 @@ from .metrics import psnr, ssim
 from .occupancy import OccupancyGrid, SampleBudget
 from .render import render_rays
 from .types import RenderOutput
+from .grid_adam import MaskedGridAdam
 from .step_graph import StepGraph, unsupported_reason
 from .visibility import JointDistillation
 
@@ -116,7 +117,8 @@ class Trainer:
     def _build_optimizer(self, state=None):
         tc = self.cfg.train
         mlp = list(self.field.density_net.parameters()) + list(self.field.color_net.parameters())
-        self.optimizer = torch.optim.Adam([
+        adam = MaskedGridAdam if tc.grid_adam == "masked" else torch.optim.Adam
+        self.optimizer = adam([
             {"params": [self.field.grid], "lr": tc.lr_grid, "name": "grid"},
             {"params": mlp, "lr": tc.lr_mlp, "name": "mlp"},
         ], betas=(0.9, 0.99), eps=1e-15, fused=True, capturable=self.step_graph is not None)
