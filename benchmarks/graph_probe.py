@@ -91,9 +91,12 @@ def main() -> None:
     trainer.train(steps=24)
     n, capacity = trainer.budget.plan()
     trainer.estimator.capacity = capacity
+    torch.cuda.synchronize()
     torch.cuda.set_sync_debug_mode("error")
     try:
-        trainer._device_step(n)
+        with torch.cuda.stream(trainer.step_graph._stream or torch.cuda.Stream()):  # where its eager steps run
+            trainer._device_step(n)
+        torch.cuda.synchronize()
         report["sync"] = {"ok": True}
     except Exception as err:  # noqa: BLE001
         report["sync"] = {"ok": False, "error": failure_chain(err), "where": where(err)}

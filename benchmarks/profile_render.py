@@ -36,7 +36,17 @@ def main(argv=None) -> int:
         pairs = [kv.split("=", 1) for kv in sets.split(";") if kv]
         if not name or any(len(kv) != 2 or kv[0] not in RENDER_KEYS for kv in pairs):
             ap.error(f"--variant {spec!r}: expected NAME:KEY=VALUE;... with keys {', '.join(RENDER_KEYS)}")
-        variants.append((name, {k: RENDER_KEYS[k](v) for k, v in pairs}))
+        try:
+            settings = {k: RENDER_KEYS[k](v) for k, v in pairs}
+        except ValueError:
+            ap.error(f"--variant {spec!r}: a value is not a number")
+        from gridnerf.configfile import RULES
+
+        for k, v in settings.items():
+            check, expected = RULES[f"render.{k}"]
+            if not check(v):
+                ap.error(f"--variant {spec!r}: render.{k} must be {expected}, not {v!r}")
+        variants.append((name, settings))
 
     from gridnerf.bench import profile_tables, synchronising_calls
     from gridnerf.cli import load_run
@@ -95,7 +105,6 @@ def time_views(trainer, split, n: int, settings: dict, sync) -> dict:
             setattr(rc, k, v)
         if est is not None:
             est.round_samples = rc.round_samples
-        targets = [split.images[i].to(trainer.device) for i in range(n)]
         trainer.render_view(split, 0)
         seconds, psnrs = 0.0, []
         for i in range(n):
@@ -104,7 +113,7 @@ def time_views(trainer, split, n: int, settings: dict, sync) -> dict:
             img, _ = trainer.render_view(split, i)
             sync()
             seconds += time.perf_counter() - start
-            psnrs.append(float(psnr(img, targets[i])))
+            psnrs.append(float(psnr(img, split.images[i].to(trainer.device))))
         row = {"ms_per_view": 1e3 * seconds / n, "psnr": sum(psnrs) / n, "marched_per_ray": float("nan"),
                "kept_per_ray": float("nan")}
         if est is not None:

@@ -97,7 +97,7 @@ def main(argv=None) -> int:
         result["variants"][name] = entry
         out.write_text(json.dumps(result, indent=2))
         del res
-        gc.collect()  # a trainer and its step graph refer to each other: free the variant before the next
+        gc.collect()  # free the variant's GPU memory (any reference cycle included) before the next
         torch.cuda.empty_cache() if torch.cuda.is_available() else None
     return 0
 

@@ -87,7 +87,6 @@ def time_render(trainer, split_name: str = "test", mode: str = "accelerated", ma
         return out.rgb.reshape(cams.height, cams.width, 3), out.samples_per_ray
 
     render(0)  # warm-up: kernel loading and allocator growth stay out of the timing
-    targets = [split.images[i].to(dev) for i in range(n)]
     psnrs, spr, seconds = [], [], 0.0
     for i in range(n):  # each view timed alone: the PSNR and the copy of its target are not rendering
         _sync(dev)
@@ -95,7 +94,7 @@ def time_render(trainer, split_name: str = "test", mode: str = "accelerated", ma
         img, samples = render(i)
         _sync(dev)
         seconds += time.perf_counter() - start
-        psnrs.append(psnr(img, targets[i]))
+        psnrs.append(psnr(img, split.images[i].to(dev)))
         spr.append(samples.mean())
     rays = n * cams.width * cams.height
     result = {"psnr": float(torch.stack(psnrs).mean()), "seconds": seconds, "ms_per_view": 1e3 * seconds / n,
@@ -236,7 +235,7 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
         bench["skipped_fraction"] = 1.0 - acc["samples_per_ray"] / max(dense["samples_per_ray"], 1e-9)
     save()
     del trainer  # free the first run's memory before the other variants train; its numbers are in `bench`
-    gc.collect()  # (a trainer and its step graph refer to each other)
+    gc.collect()  # its GPU memory, before the next run allocates (any reference cycle included)
     if torch.cuda.is_available():
         torch.cuda.empty_cache()
     for name, vcfg in pending:
@@ -298,9 +297,14 @@ def cmd_bench(args) -> int:
         cfg = resolve_config(args.config, sets, _scene_extra(args))
         validate(cfg)
         if args.no_skip_set:
+            if not cfg.occupancy.enabled:
+                raise ConfigError("--no-skip-set: this config does not skip (occupancy.enabled is false), so no "
+                                  "run without skipping is trained")
             no_skip_cfg = resolve_config(args.config, sets + ["occupancy.enabled=false"] + list(args.no_skip_set),
                                          _scene_extra(args))
             validate(no_skip_cfg)
+            if no_skip_cfg.occupancy.enabled:
+                raise ConfigError("--no-skip-set occupancy.enabled=true: the run without skipping must not skip")
         from .train import resolve_device, scene_from_config
 
         scene = scene_from_config(cfg, resolve_device(cfg.train.device))

@@ -384,7 +384,7 @@ RULES: dict[str, tuple] = {
     "render.train_step_divisions": (_ge0, ">= 0 (0 = same as step_divisions)"),
     "render.early_stop_eps": (lambda v: 0 <= v < 1, "in [0, 1)"),
     "render.chunk": (_ge1, ">= 1"),
-    "render.round_samples": (_ge0, ">= 0 (0 = one pass)"),
+    "render.round_samples": (lambda v: 0 <= v <= 1 << 20, "in 0 .. 2^20 (0 = one pass)"),
     "render.mlp_dtype": (lambda v: v in ("float32", "float16", "bfloat16"), "float32, float16 or bfloat16"),
     "train.grid_adam": (lambda v: v in ("dense", "masked"), "dense or masked"),
     "occupancy.resolution": (_ge2, ">= 2"),

@@ -402,7 +402,7 @@ class OccupancyGrid(nn.Module):
         return self._render_samples(field, rays_o, rays_d, step, decode=True)
 
     def _render_samples(self, field, rays_o: torch.Tensor, rays_d: torch.Tensor, step: float, decode: bool):
-        if self.round_samples > 0 and self.early_stop_eps > 0:
+        if self.round_samples > 0 and self.early_stop_eps > 0 and rays_o.shape[0]:
             ray_idx, t0, t1, sigma, geo, marched = self._render_rounds(field, rays_o, rays_d, step, decode)
             self._count(rays_o, rays_d, step, marched, t0.shape[0])
             return ray_idx, t0, t1, sigma, geo
@@ -432,8 +432,9 @@ class OccupancyGrid(nn.Module):
         samples of each ray still live, from where its last round stopped; a ray leaves once its
         transmittance is below early_stop_eps or its samples are used up. The kept samples are the one-pass
         ones (the same transmittance rule, accumulated across rounds in float64), sorted by ray (a stable
-        sort: rounds come in t order). Three host syncs a round (the sizes of the march, of the kept samples
-        and of the live rays). -> (ray_idx, t0, t1, sigma, geo (None unless decode), marched)."""
+        sort: rounds come in t order); identical up to float64 rounding of a transmittance at the threshold.
+        Three host syncs a round (the sizes of the march, of the kept samples and of the live rays).
+        -> (ray_idx, t0, t1, sigma, geo (None unless decode), marched)."""
         n, dev = rays_o.shape[0], rays_o.device
         aabb = self.aabb.to(rays_o)
         live = torch.arange(n, device=dev)
@@ -456,7 +457,7 @@ class OccupancyGrid(nn.Module):
             optical = optical + (seg[1:] - seg[:-1])
             going = ((resume >= 0) & (torch.exp(-optical) >= self.early_stop_eps)).nonzero().squeeze(1)
             live, k_from, optical = live[going], resume[going], optical[going]
-            limit *= ROUND_GROWTH
+            limit = min(limit * ROUND_GROWTH, 1 << 24)  # a ray's samples a round: int32-safe in the kernel
         ray_idx = torch.cat([p[0] for p in parts])
         order = torch.sort(ray_idx, stable=True).indices
         t0, t1, sigma = (torch.cat([p[i] for p in parts])[order] for i in (1, 2, 3))
@@ -480,8 +481,9 @@ class OccupancyGrid(nn.Module):
 
     def sample_stats(self) -> dict:
         """Counters of the rendering (no-grad) samples since reset_stats(), and the derived fractions:
-        skipped_fraction (of the dense samples in the scene box, skipped as empty), terminated_fraction (of
-        the marched samples, dropped by early termination), samples_per_ray (rendered)."""
+        skipped_fraction (of the dense samples in the scene box, never marched: empty, or with rendering
+        rounds also behind an opaque ray's last round), terminated_fraction (of the marched samples, dropped
+        by early termination), samples_per_ray (rendered)."""
         if self._stats is None:
             raise RuntimeError("sample_stats(): call reset_stats() before rendering to count samples")
         s = dict(self._stats)

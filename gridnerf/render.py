@@ -21,7 +21,7 @@ def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.T
     possibly padded with samples of a dummy ray index R. Without grad, a field with decode/color and an
     estimator with sample_decoded reuse the early-termination pass's density and decode only the colour.
     `chunk` splits large batches (evaluation); training passes None. mlp_dtype (a key of MLP_DTYPES)
-    runs that rendering path's decoder MLPs under autocast at lower precision; density stays float32.
+    runs that rendering path's decoder MLPs under autocast at lower precision (sigma's softplus in float32).
     """
     rays_d = unit_directions(rays_d)
     if chunk is not None and rays_o.shape[0] > chunk:

@@ -24,9 +24,11 @@ METRICS = "metrics.json"
 LOG = "train.log"
 RENDERS = "renders"
 
-# Keys that steer a run without changing what it is: a resumed run may change them.
+# Keys that steer a run without changing what it is: a resumed run may change them (how a step or a render
+# executes: a CUDA graph, the rendering MLPs' precision, rendering rounds, as the chunk and the device).
 RUN_CONTROL_KEYS = ("train.steps", "train.max_seconds", "train.device", "train.log_every", "train.eval_every",
-                    "train.checkpoint_every", "render.chunk")
+                    "train.checkpoint_every", "render.chunk", "render.mlp_dtype", "render.round_samples",
+                    "train.cuda_graph")
 
 
 class RunDir:

@@ -16,6 +16,7 @@ The eager step stays the reference: tests/test_step_graph.py compares the two on
 from __future__ import annotations
 
 import math
+import weakref
 
 import torch
 
@@ -46,7 +47,7 @@ class StepGraph:
     a CUDA graph when the captured one still fits, else run eagerly (capturing when it may)."""
 
     def __init__(self, trainer):
-        self.trainer = trainer
+        self._trainer = weakref.ref(trainer)  # the trainer owns this: no cycle keeping a dropped run's memory
         self.graph = None
         self.static = None
         self.rays = self.capacity = 0
@@ -58,6 +59,10 @@ class StepGraph:
         self._bitfield = None
         self._demand = None
         self._stream = None  # warm-up and capture stream (one, kept: Warp's stream cache knows it)
+
+    @property
+    def trainer(self):
+        return self._trainer()
 
     def _current_refs(self) -> tuple:
         t = self.trainer

@@ -91,21 +91,19 @@ def march_torch(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: i
             after = k >= k_from.long()[ray_idx.long()]
             ray_idx, t0, t1, k = ray_idx[after], t0[after], t1[after], k[after]
         if limit > 0:
-            first = torch.searchsorted(ray_idx.contiguous(), torch.arange(n, device=ray_idx.device, dtype=ray_idx.dtype))
+            rays = torch.arange(n, device=ray_idx.device, dtype=ray_idx.dtype)
+            first = torch.searchsorted(ray_idx.contiguous(), rays)
             rank = torch.arange(ray_idx.shape[0], device=ray_idx.device) - first[ray_idx.long()]
             nxt = rank == limit
             resume[ray_idx[nxt].long()] = k[nxt].int()
             take = rank < limit
             ray_idx, t0, t1 = ray_idx[take], t0[take], t1[take]
     demand = torch.tensor(ray_idx.shape[0], dtype=torch.int64, device=rays_o.device)
-    if with_resume:
-        return ray_idx, t0, t1, demand, resume
-    if capacity is None:
-        return ray_idx, t0, t1, demand
-    s = min(ray_idx.shape[0], capacity)
-    pad = capacity - s
-    return (torch.cat([ray_idx[:s], ray_idx.new_full((pad,), n)]), torch.cat([t0[:s], t0.new_zeros(pad)]),
-            torch.cat([t1[:s], t1.new_zeros(pad)]), demand)
+    if capacity is not None:
+        s, pad = min(ray_idx.shape[0], capacity), max(0, capacity - ray_idx.shape[0])
+        ray_idx = torch.cat([ray_idx[:s], ray_idx.new_full((pad,), n)])
+        t0, t1 = torch.cat([t0[:s], t0.new_zeros(pad)]), torch.cat([t1[:s], t1.new_zeros(pad)])
+    return (ray_idx, t0, t1, demand, resume) if with_resume else (ray_idx, t0, t1, demand)
 
 
 def _pack(occ: torch.Tensor) -> torch.Tensor:

@@ -232,7 +232,7 @@ def march_write(
     s = offsets[r]
     end = capacity
     if limit > 0:
-        end = wp.min(capacity, s + limit)
+        end = s + wp.min(limit, capacity - s)  # not min(capacity, s + limit): s + limit may overflow int32
     k = next_sample(first_of_ray(k_from, r, near, step), o, d, far, lo, cell, inv, step, bits, levels, n_levels)
     while k >= 0 and s < end:
         ray_indices[s] = r

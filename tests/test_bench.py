@@ -54,4 +54,9 @@ def test_bench_no_skip_set_configures_only_the_run_without_skipping(tmp_path):
 def test_bench_no_skip_set_needs_a_training_bench_with_compare_dense(tmp_path):
     assert_error(gridnerf("bench", "--scene", "sphere", "--no-skip-set", "train.batch_rays=64",
                           "--out", tmp_path / "b"), "--compare-dense")
+    common = ("bench", "--scene", "sphere", "--config", "tiny", "--compare-dense", "--device", "cpu")
+    assert_error(gridnerf(*common, "--no-skip-set", "occupancy.enabled=true", "--out", tmp_path / "b"),
+                 "must not skip")
+    assert_error(gridnerf(*common, "--set", "occupancy.enabled=false", "--no-skip-set", "train.batch_rays=64",
+                          "--out", tmp_path / "b"), "does not skip")
     assert not (tmp_path / "b").exists()

@@ -201,6 +201,12 @@ def test_resume_can_extend_steps_and_restating_the_run_is_fine(tiny_run, tmp_pat
                             "--set", "train.log_every=1")
     assert rc == 0, err
     assert load_checkpoint(run / "checkpoint.pt")["global_step"] == 126
+    # how steps and renders execute may change too (a preset that turned them on must resume older runs)
+    rc, out, err = gridnerf("train", "--out", run, "--resume", "--no-progress", "--set", "train.steps=128",
+                            "--set", "train.cuda_graph=true", "--set", "render.mlp_dtype=bfloat16",
+                            "--set", "render.round_samples=4")
+    assert rc == 0, err
+    assert load_checkpoint(run / "checkpoint.pt")["global_step"] == 128
     before = snapshot(run)
     assert_error(gridnerf("train", "--out", run, "--resume", "--set", "train.lr_mlp=0.01"),
                  "different run", "train.lr_mlp")

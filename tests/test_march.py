@@ -353,6 +353,7 @@ def test_march_in_rounds_matches_twin_and_chains_to_the_whole_march(device, limi
     # the twin's samples equal the kernel's unless a midpoint ties on a cell face (see above): then only
     # the chain is checked
     exact = torch.equal(whole[0], reference.march_torch(o, d, aabb, bits, table, step)[0])
+    assert exact or device.type == "cuda"  # (no fused multiply-add on the CPU: exact there)
     k_from = torch.full((300,), -1, dtype=torch.int32, device=device)
     live = torch.arange(300, device=device)
     got = []

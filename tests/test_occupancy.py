@@ -376,7 +376,7 @@ def test_trained_field_accelerated_matches_dense():
             trainer.cfg.render.mlp_dtype = dtype
             low, _ = trainer.render_view(scene.test, i)
             trainer.cfg.render.mlp_dtype = "float32"
-            assert low.dtype == fast.dtype and float(psnr(low, fast)) >= floor, dtype  # the same samples
+            assert low.dtype == fast.dtype and float(psnr(low, fast)) >= floor, dtype
             assert abs(float(psnr(low, gt)) - float(psnr(fast, gt))) <= 0.01, dtype
     stats = est.sample_stats()
     assert stats["skipped_fraction"] > 0.25
@@ -418,3 +418,6 @@ def test_rendering_in_rounds_keeps_the_one_pass_samples(round_samples):
     assert counts[round_samples]["rendered_samples"] == counts[0]["rendered_samples"]
     assert counts[0]["terminated_fraction"] > 0.2  # the scene has opaque rays to stop
     assert counts[round_samples]["marched_samples"] < counts[0]["marched_samples"]
+    with torch.no_grad():  # no rays at all: an empty image, as in one pass
+        empty = render_rays(trainer.field, o[:0], d[:0], trainer.aabb, trainer.eval_step_size, trainer.background, est)
+    assert empty.rgb.shape == (0, 3)

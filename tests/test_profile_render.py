@@ -4,6 +4,8 @@ import json
 import math
 from pathlib import Path
 
+import pytest
+
 from helpers import gridnerf
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "profile_render.py"
@@ -20,6 +22,9 @@ def test_profile_render_reports_time_and_trace(tmp_path, one_cli_thread):
     assert mod.main(["--run", str(run), "--views", "1", "--chunk", "300", "--device", "cpu", "--out", str(out),
                      "--variant", "rounds:round_samples=2", "--variant", "half:mlp_dtype=bfloat16;chunk=200"]) == 0
     res = json.loads(out.read_text())
+    for bad in ("half:mlp_dtype=fp16", "c:chunk=0", "r:round_samples=x"):  # refused before any rendering
+        with pytest.raises(SystemExit):
+            mod.main(["--run", str(run), "--device", "cpu", "--variant", bad])
     rows = res["variants"]
     assert set(rows) == {"as_run", "rounds", "half"}
     assert rows["rounds"]["kept_per_ray"] == rows["as_run"]["kept_per_ray"]  # rounds keep the same samples
