@@ -10,6 +10,8 @@ that block's exit face, backing off by a few ulps so a sample on the face is tes
 levels: [L, 4] int32 rows (res_x, res_y, res_z, byte offset into bits), level 0 the finest
 (bit layout in kernels/occupancy.py). aabb: [2, 3] (min, max) of the grid. Directions need not be unit
 (t is then in units of |d|); a zero component is handled exactly, an all-zero direction gives no samples.
+Rounds (rendering): k_from[r] >= 0 starts ray r at sample k_from[r], limit > 0 takes at most that many
+samples a ray, and march_count's resume[r] is the k of the first sample the limit left out (-1: none).
 """
 from typing import Any
 
