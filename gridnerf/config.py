@@ -36,7 +36,7 @@ class RenderConfig:
     train_step_divisions: int = 0    # 0 = same as step_divisions; coarser steps train faster
     train_jitter: bool = False       # training rays start a random fraction of a step back (stratified samples)
     early_stop_eps: float = 1e-4     # stop a ray once transmittance falls below this
-    round_samples: int = 0           # > 0: rendering marches in rounds of this many samples a ray (doubling), opaque rays stop early (CPU: ~10% faster; H100: 1.55x slower, sync-bound)
+    round_samples: int = 0           # > 0: render in rounds of this many samples a ray (doubling); H100: slower
     mlp_dtype: str = "float32"       # the decoder MLPs' precision when rendering (float16/bfloat16: autocast; training stays fp32)
     chunk: int = 1 << 15             # rays per chunk at evaluation
 

@@ -1,7 +1,8 @@
 """The training step's device work captured as one CUDA graph and replayed (Trainer, train.cuda_graph).
 
-On an H100 the step is launch-bound: ~140 launches cost 10 ms of host time for 4 ms of GPU work. A graph
-replay launches them all at once. A graph freezes shapes and addresses, so:
+A graph replay launches the step's ~140 kernels at once (session 3's H100 step was launch-bound: 10 ms of
+host time for 4 ms of GPU work; since launches are recorded, the graph gains 5-12% on lego, session 6).
+A graph freezes shapes and addresses, so:
 - the ray count and the sample buffer are fixed at capture (the budget's plan, with headroom); when the
   plan needs fewer rays or more samples the graph is dropped, the eager step adapts and a later step
   captures again;
@@ -10,7 +11,8 @@ replay launches them all at once. A graph freezes shapes and addresses, so:
   replay (a tightened box changes its shape and drops the graph);
 - learning rates live in device tensors (updated in place), and so does the step index the non-finite
   guard records;
-- the trainer's generator is registered with the graph, so each replay draws fresh rays.
+- the trainer's generator is registered with the graph, so each replay draws fresh rays;
+- every eager step runs on the capture stream too (_eager: autograd's per-parameter nodes outlive a step).
 The eager step stays the reference: tests/test_step_graph.py compares the two on CUDA.
 """
 from __future__ import annotations
