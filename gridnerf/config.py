@@ -37,7 +37,7 @@ class RenderConfig:
     train_jitter: bool = False       # training rays start a random fraction of a step back (stratified samples)
     early_stop_eps: float = 1e-4     # stop a ray once transmittance falls below this
     round_samples: int = 0           # > 0: render in rounds of this many samples a ray (doubling); H100: slower
-    mlp_dtype: str = "float32"       # the decoder MLPs' precision when rendering (float16/bfloat16: autocast; training stays fp32)
+    mlp_dtype: str = "float32"       # rendering's decoder MLPs: float32 | float16 | bfloat16 (autocast)
     chunk: int = 1 << 15             # rays per chunk at evaluation
 
 
@@ -69,7 +69,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"             # auto | cpu | cuda
     tf32: bool = True                # TensorFloat-32 matmuls for the MLPs on CUDA (Ampere and newer)
-    cuda_graph: bool = False         # replay the step as a CUDA graph once its shapes settle (CUDA only; on in the lego preset)
+    cuda_graph: bool = False         # replay the step as a CUDA graph once its shapes settle (CUDA only)
     eval_every: int = 0              # 0 = only at the end
     log_every: int = 50
     checkpoint_every: int = 0        # 0 = only at the end
