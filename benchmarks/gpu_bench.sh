@@ -15,7 +15,7 @@ case "$what" in
   tests)
     python3 -P -m pytest -q -x -k cuda -p no:cacheprovider tests/test_kernels.py tests/test_render.py \
       tests/test_march.py tests/test_occupancy.py tests/test_visibility.py tests/test_encoding.py \
-      tests/test_joint_visibility.py tests/test_step_graph.py tests/test_fit_box.py "$@" 2>&1 | tee "$OUT/tests_cuda.log" | tail -12
+      tests/test_joint_visibility.py tests/test_step_graph.py tests/test_fit_box.py tests/test_grid_adam.py "$@" 2>&1 | tee "$OUT/tests_cuda.log" | tail -12
     ;;
   lego)
     python3 -P -m gridnerf bench --data /tmp/lego_400 --config lego --device cuda --compare-dense \
