@@ -112,12 +112,11 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
     rays_o = rays_o.contiguous()
     rays_d = rays_d.to(dt).contiguous()
     aabb = aabb.to(dt).contiguous()
-    if k_from is None:
-        k_from = torch.full((n,), -1, dtype=torch.int32, device=dev)
+    none = torch.empty(0, dtype=torch.int32, device=dev)  # the kernels' "no rounds": no fill in a training step
     head = [rays_o, rays_d, aabb, bitfield.contiguous(), levels, levels.shape[0], _scalar(step, dt),
-            k_from.int().contiguous(), int(limit)]
+            none if k_from is None else k_from.int().contiguous(), int(limit)]
     counts = _alloc((n,), rays_o, torch.int32)
-    resume = _alloc((n,), rays_o, torch.int32)
+    resume = _alloc((n,), rays_o, torch.int32) if with_resume else none
     if n:
         launch(march_kernels.march_count, n, head, [counts, resume], dev)
     csum = torch.cumsum(counts, 0, dtype=torch.int64)

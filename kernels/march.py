@@ -173,8 +173,11 @@ def _grid_frame(aabb: wp.array2d(dtype=Any), levels: wp.array2d(dtype=wp.int32))
 @wp.func
 def first_of_ray(k_from: wp.array(dtype=wp.int32), r: int, near: Any, step: Any):
     """Where ray r's search starts: its first sample in the box, or k_from[r] when that lies further on
-    (a march resumed in rounds; -1 = from the start)."""
-    return wp.max(first_sample(near, step), k_from[r])
+    (a march resumed in rounds; -1 = from the start; an empty k_from: every ray from the start)."""
+    k = first_sample(near, step)
+    if k_from.shape[0] > 0:
+        k = wp.max(k, k_from[r])
+    return k
 
 
 @wp.kernel
@@ -191,8 +194,8 @@ def march_count(
     counts: wp.array(dtype=wp.int32),
     resume: wp.array(dtype=wp.int32),
 ):
-    """counts[r]: ray r's samples from k_from[r] on, at most `limit` (<= 0: all); resume[r]: the k of its
-    first sample left out by the limit, -1 when none is left."""
+    """counts[r]: ray r's samples from k_from[r] on, at most `limit` (<= 0: all); resume[r] (when resume is
+    not empty): the k of its first sample left out by the limit, -1 when none is left."""
     r = wp.tid()
     o = _ray(rays_o, r)
     d = _ray(rays_d, r)
@@ -204,7 +207,8 @@ def march_count(
         n += 1
         k = next_sample(k + 1, o, d, far, lo, cell, inv, step, bits, levels, n_levels)
     counts[r] = n
-    resume[r] = k
+    if resume.shape[0] > 0:  # (empty when the caller does not march in rounds)
+        resume[r] = k
 
 
 @wp.kernel
