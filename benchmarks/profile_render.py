@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     print(result["table"])
     result["variants"] = {}
     for name, settings in [("as_run", {})] + variants:
-        result["variants"][name] = row = time_views(trainer, split, n, settings, sync)
+        result["variants"][name] = row = time_views(trainer, n, settings)
         print(f"[{name}] {settings}: {row['ms_per_view']:.2f} ms/view, {row['psnr']:.3f} dB, "
               f"{row['marched_per_ray']:.2f} marched / {row['kept_per_ray']:.2f} kept samples a ray", flush=True)
     if args.out:
@@ -93,10 +93,10 @@ def main(argv=None) -> int:
 RENDER_KEYS = {"round_samples": int, "mlp_dtype": str, "chunk": int}
 
 
-def time_views(trainer, split, n: int, settings: dict, sync) -> dict:
-    """ms per view (each view synchronised alone, after a warm-up view), mean PSNR and the sample counts
-    of `n` views rendered with `settings` (RENDER_KEYS) in place of the run's; the run's are restored."""
-    from gridnerf.metrics import psnr
+def time_views(trainer, n: int, settings: dict) -> dict:
+    """gridnerf.bench.time_render of `n` test views with `settings` (RENDER_KEYS) in place of the run's
+    (restored after): ms per view, mean PSNR, marched and kept samples a ray."""
+    from gridnerf.bench import time_render
 
     rc, est = trainer.cfg.render, trainer.estimator
     saved = {k: getattr(rc, k) for k in settings}
@@ -105,25 +105,9 @@ def time_views(trainer, split, n: int, settings: dict, sync) -> dict:
             setattr(rc, k, v)
         if est is not None:
             est.round_samples = rc.round_samples
-        trainer.render_view(split, 0)
-        seconds, psnrs = 0.0, []
-        for i in range(n):
-            sync()
-            start = time.perf_counter()
-            img, _ = trainer.render_view(split, i)
-            sync()
-            seconds += time.perf_counter() - start
-            psnrs.append(float(psnr(img, split.images[i].to(trainer.device))))
-        row = {"ms_per_view": 1e3 * seconds / n, "psnr": sum(psnrs) / n, "marched_per_ray": float("nan"),
-               "kept_per_ray": float("nan")}
-        if est is not None:
-            est.reset_stats()
-            trainer.render_view(split, 0)
-            stats = est.sample_stats()
-            est.reset_stats(enabled=False)
-            row["marched_per_ray"] = stats["marched_samples"] / max(1, stats["rays"])
-            row["kept_per_ray"] = stats["rendered_samples"] / max(1, stats["rays"])
-        return row
+        res = time_render(trainer, "test", "accelerated", n)
+        return {"ms_per_view": res["ms_per_view"], "psnr": res["psnr"],
+                "marched_per_ray": res.get("marched_per_ray", float("nan")), "kept_per_ray": res["samples_per_ray"]}
     finally:
         for k, v in saved.items():
             setattr(rc, k, v)

@@ -4,6 +4,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+MLP_DTYPE_NAMES = ("float32", "float16", "bfloat16")  # render.mlp_dtype values (gridnerf.render.MLP_DTYPES)
+
 
 @dataclass
 class SceneConfig:

@@ -25,7 +25,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 
-from .config import Config
+from .config import MLP_DTYPE_NAMES, Config
 from .errors import ConfigError
 
 PARENT_KEY = "parent"
@@ -385,7 +385,7 @@ RULES: dict[str, tuple] = {
     "render.early_stop_eps": (lambda v: 0 <= v < 1, "in [0, 1)"),
     "render.chunk": (_ge1, ">= 1"),
     "render.round_samples": (lambda v: 0 <= v <= 1 << 20, "in 0 .. 2^20 (0 = one pass)"),
-    "render.mlp_dtype": (lambda v: v in ("float32", "float16", "bfloat16"), "float32, float16 or bfloat16"),
+    "render.mlp_dtype": (lambda v: v in MLP_DTYPE_NAMES, " or ".join(MLP_DTYPE_NAMES)),
     "train.grid_adam": (lambda v: v in ("dense", "masked"), "dense or masked"),
     "occupancy.resolution": (_ge2, ">= 2"),
     "occupancy.levels": (_ge1, ">= 1"),

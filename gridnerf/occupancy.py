@@ -138,12 +138,18 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
     return ray_indices, t_start, t_end, demand
 
 
-def transmittance_before(sigma, t_start, t_end, ray_indices, n_rays: int) -> torch.Tensor:
-    """Transmittance [S] in front of each packed sample (exclusive per ray), by the composite's tau rule."""
+def optical_depth_before(sigma, t_start, t_end, ray_indices, n_rays: int):
+    """Optical depth in front of each packed sample (exclusive per ray) [S] and each ray's total [n_rays],
+    float64, by the composite's tau rule."""
     tau = sanitize_optical_depth(sigma, t_end - t_start).double()
     csum = torch.cumsum(tau, 0)
-    start = torch.cat([csum.new_zeros(1), csum])[segment_offsets(ray_indices, n_rays)[:-1]]
-    return torch.exp(-torch.clamp(csum - tau - start[ray_indices.long()], min=0.0))
+    seg = torch.cat([csum.new_zeros(1), csum])[segment_offsets(ray_indices, n_rays)]  # [n_rays + 1]
+    return torch.clamp(csum - tau - seg[:-1][ray_indices.long()], min=0.0), seg[1:] - seg[:-1]
+
+
+def transmittance_before(sigma, t_start, t_end, ray_indices, n_rays: int) -> torch.Tensor:
+    """Transmittance [S] in front of each packed sample (exclusive per ray), by the composite's tau rule."""
+    return torch.exp(-optical_depth_before(sigma, t_start, t_end, ray_indices, n_rays)[0])
 
 
 def _as_res(resolution) -> tuple[int, int, int]:
@@ -437,7 +443,7 @@ class OccupancyGrid(nn.Module):
         n, dev = rays_o.shape[0], rays_o.device
         aabb = self.aabb.to(rays_o)
         live = torch.arange(n, device=dev)
-        k_from = torch.full((n,), -1, dtype=torch.int32, device=dev)
+        k_from = None  # the first round starts every ray at the box
         optical = torch.zeros(n, dtype=torch.float64, device=dev)  # of the live rays' samples so far
         parts, marched, limit = [], 0, self.round_samples
         while live.shape[0]:
@@ -447,13 +453,10 @@ class OccupancyGrid(nn.Module):
             marched += t0.shape[0]
             x = o[idx.long()] + (0.5 * (t0 + t1))[:, None] * d[idx.long()]
             sigma, geo = field.decode(x) if decode else (field.density(x), None)
-            tau = sanitize_optical_depth(sigma.to(t0.dtype), t1 - t0).double()
-            csum = torch.cumsum(tau, 0)
-            seg = torch.cat([csum.new_zeros(1), csum])[segment_offsets(idx, live.shape[0])]  # [live + 1]
-            before = optical[idx.long()] + torch.clamp(csum - tau - seg[:-1][idx.long()], min=0.0)
-            kept = (torch.exp(-before) >= self.early_stop_eps).nonzero().squeeze(1)
+            before, total = optical_depth_before(sigma.to(t0.dtype), t0, t1, idx, live.shape[0])
+            kept = (torch.exp(-(optical[idx.long()] + before)) >= self.early_stop_eps).nonzero().squeeze(1)
             parts.append((live[idx[kept].long()], t0[kept], t1[kept], sigma[kept], geo[kept] if decode else None))
-            optical = optical + (seg[1:] - seg[:-1])
+            optical = optical + total
             going = ((resume >= 0) & (torch.exp(-optical) >= self.early_stop_eps)).nonzero().squeeze(1)
             live, k_from, optical = live[going], resume[going], optical[going]
             limit = min(limit * ROUND_GROWTH, 1 << 24)  # a ray's samples a round: int32-safe in the kernel

@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import torch
 
+from .config import MLP_DTYPE_NAMES
 from .data.rays import unit_directions
 from .ops import composite
 from .reference import live_samples, uniform_samples
 from .types import RenderOutput
 
-MLP_DTYPES = {"float32": None, "float16": torch.float16, "bfloat16": torch.bfloat16}  # None: no autocast
+# render.mlp_dtype -> the autocast dtype (None: float32, no autocast)
+MLP_DTYPES = dict(zip(MLP_DTYPE_NAMES, (None, torch.float16, torch.bfloat16)))
 
 
 def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.Tensor, step: float,
