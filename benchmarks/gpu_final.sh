@@ -19,8 +19,13 @@ for part in lego_c lego_t; do if [ -d .gpu/$part ]; then cp -r .gpu/$part/. /tmp
 rm -f /tmp/lego_400/transforms_val.json  # the carried json has no val images
 python3 -m pip install -q --no-deps --no-build-isolation --no-index --upgrade --target /tmp/site . 2>&1 | tail -2
 if [[ " $PARTS " == *" bench "* ]]; then
+  set -f  # list values such as field.upsample_steps=[1000,2000] are not globs
+  if [ -n "${BENCH_BEST:-}" ] && [ -f /tmp/last_sweep.json ]; then  # the last graph sweep's winner at its last budget
+    BEST_SETS=$(python3 -P benchmarks/sweep.py --best /tmp/last_sweep.json); echo "bench with the sweep's best: $BEST_SETS"
+  fi
   BUDGETS=${BUDGETS:-10,30,60,120} EVAL_VIEWS=${EVAL_VIEWS:-10} DENSE_VIEWS=${DENSE_VIEWS:-8} \
-    timeout "${BENCH_S:-400}" bash benchmarks/gpu_bench.sh lego ${BENCH_ARGS:-}
+    timeout "${BENCH_S:-400}" bash benchmarks/gpu_bench.sh lego ${BENCH_ARGS:-} ${BEST_SETS:-}
+  set +f
 fi
 if [[ " $PARTS " == *" probe "* ]]; then  # why a CUDA-graph capture of the step fails (benchmarks/graph_probe.py)
   timeout "${PROBE_S:-120}" python3 -P benchmarks/graph_probe.py --out "$OUT/graph_probe.json" 2>&1 \
@@ -43,9 +48,11 @@ if [[ " $PARTS " == *" graph "* ]]; then
   set -f  # no globbing of list values such as field.upsample_steps=[1350,2700]
   for v in ${SWEEP_VARIANTS:-eager: graph:train.cuda_graph=true}; do variants+=(--variant "$v"); done
   set +f
-  timeout "${GRAPH_S:-240}" python3 -P benchmarks/sweep.py --data /tmp/lego_400 --config lego --budgets 30,60 \
-    --eval-views 10 --profile "${PROFILE_STEPS:-20}" "${variants[@]}" --out "$OUT/graph_sweep.json" \
-    2>&1 | grep -v Warning | grep "^\[" | cut -c1-400
+  timeout "${GRAPH_S:-240}" python3 -P benchmarks/sweep.py --data /tmp/lego_400 --config lego \
+    --budgets "${SWEEP_BUDGETS:-30,60}" --eval-views "${EVAL_VIEWS:-10}" --profile "${PROFILE_STEPS:-20}" \
+    "${variants[@]}" --out "$OUT/graph_sweep.json" 2>&1 | tee "$OUT/graph_sweep.log" | grep -v Warning \
+    | grep "^\[" | cut -c1-400
+  cp "$OUT/graph_sweep.json" /tmp/last_sweep.json 2>/dev/null  # for a later call's BENCH_BEST=1
 fi
 if [[ " $PARTS " == *" run "* ]]; then  # a plain lego run for the render and profile parts (no head)
   timeout "${RUN_S:-90}" python3 -P -m gridnerf train --config lego --data /tmp/lego_400 --device cuda \

@@ -86,10 +86,10 @@ def main(argv=None) -> int:
         entry = {"sets": sets}
         if i == 0 and args.profile:
             prof = profile_steps(cfg, scene, 300, args.profile)
-            print(prof.pop("table"))
-            print(prof.pop("cpu_table"))
-            entry["profile"] = prof
-            print(f"[{name}] profile: {prof}", flush=True)
+            print(prof["table"])
+            print(prof["cpu_table"])
+            entry["profile"] = prof  # the tables too: a call's printed output may be filtered
+            print(f"[{name}] profile: {dict((k, v) for k, v in prof.items() if 'table' not in k)}", flush=True)
         res = time_to_psnr(cfg, scene, budgets, args.eval_views,
                            progress=lambda pt: print(f"[{name}] {pt}", flush=True))
         entry["points"] = res["points"]
