@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # One GPU session in three device calls (the carry limit is 64 MiB a call; see BENCHMARKS.md).
-#   call 1: carry .gpu/warp.part1 .gpu/lego_a [.gpu/lego_b]  -> bash benchmarks/gpu_session.sh stage1
-#   call 2: carry .gpu/warp.part2 .gpu/install-warp.sh .gpu/lego_t|.gpu/lego_c .gpu/pylib
+#   call 1: carry .gpu/warp.part1 .gpu/lego_a          -> bash benchmarks/gpu_session.sh stage1
+#   call 2: carry .gpu/warp.part2 .gpu/install-warp.sh .gpu/lego_t|.gpu/lego_b .gpu/pylib
 #                                                      -> bash benchmarks/gpu_session.sh stage2
-# The whole 200-view test set: lego_b in call 1 and lego_c in call 2 (each call stays under 64 MiB);
-# the first 25 test views only: lego_t in call 2.
+# The first 25 test views: lego_t in call 2. The whole 200-view test set: lego_b in call 2 and lego_c in
+# the next call (gpu_final.sh copies it): a call carries at most 64 MiB with the working tree.
 #   call 3: bash benchmarks/gpu_session.sh run [ARGS...]  (or benchmarks/gpu_final.sh)
 # .gpu/lego_a holds lego_400's json files and train/; lego_t the first 25 test views with a
 # transforms_test.json trimmed to them (the bench evaluates the first 10); lego_b and lego_c, when
@@ -19,7 +19,6 @@ case "$stage" in
     mkdir -p /tmp/gpu /tmp/lego_400
     cp .gpu/warp.part1 /tmp/gpu/
     cp -r .gpu/lego_a/. /tmp/lego_400/
-    if [ -d .gpu/lego_b ]; then cp -r .gpu/lego_b/. /tmp/lego_400/; fi
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
     ;;
   stage2)
