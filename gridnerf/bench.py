@@ -64,12 +64,13 @@ def profile_tables(fn, device: torch.device, rows: int = 30, cpu_rows: int = 20)
 
 
 @torch.no_grad()
-def time_render(trainer, split_name: str = "test", mode: str = "accelerated", max_views: int = 0) -> dict:
+def time_render(trainer, split_name: str = "test", mode: str = "accelerated", max_views: int = 0,
+                repeats: int = 1) -> dict:
     """Render a split with the accelerated path or the dense reference; time each view's render (rays,
-    march, decode, composite; not its PSNR) after one warm-up view.
+    march, decode, composite; not its PSNR) after one warm-up view, `repeats` times over the views.
 
-    Returns psnr (mean over views), seconds (all timed views), ms_per_view, samples_per_ray,
-    rays_per_second and views.
+    Returns psnr (mean over views, first repeat), seconds (all timed views: the median repeat), ms_per_view,
+    samples_per_ray, rays_per_second, views and repeat_seconds (each repeat's total).
     """
     split = getattr(trainer.scene, split_name)
     n = len(split) if not max_views else min(max_views, len(split))
@@ -87,19 +88,24 @@ def time_render(trainer, split_name: str = "test", mode: str = "accelerated", ma
         return out.rgb.reshape(cams.height, cams.width, 3), out.samples_per_ray
 
     render(0)  # warm-up: kernel loading and allocator growth stay out of the timing
-    psnrs, spr, seconds = [], [], 0.0
-    for i in range(n):  # each view timed alone: the PSNR and the copy of its target are not rendering
-        _sync(dev)
-        start = time.perf_counter()
-        img, samples = render(i)
-        _sync(dev)
-        seconds += time.perf_counter() - start
-        psnrs.append(psnr(img, split.images[i].to(dev)))
-        spr.append(samples.mean())
+    psnrs, spr, repeat_seconds = [], [], []
+    for r in range(max(1, repeats)):
+        seconds = 0.0
+        for i in range(n):  # each view timed alone: the PSNR and the copy of its target are not rendering
+            _sync(dev)
+            start = time.perf_counter()
+            img, samples = render(i)
+            _sync(dev)
+            seconds += time.perf_counter() - start
+            if r == 0:  # the same field and views: later repeats only time
+                psnrs.append(psnr(img, split.images[i].to(dev)))
+                spr.append(samples.mean())
+        repeat_seconds.append(seconds)
+    seconds = sorted(repeat_seconds)[(len(repeat_seconds) - 1) // 2]  # the median (lower of an even count)
     rays = n * cams.width * cams.height
     result = {"psnr": float(torch.stack(psnrs).mean()), "seconds": seconds, "ms_per_view": 1e3 * seconds / n,
               "samples_per_ray": float(torch.stack(spr).mean()), "rays_per_second": rays / seconds, "views": n,
-              "per_view_psnr": [float(p) for p in psnrs]}
+              "repeat_seconds": repeat_seconds, "per_view_psnr": [float(p) for p in psnrs]}
     est = trainer.estimator
     if mode == "accelerated" and est is not None:  # where the samples go, counted on view 0 after the timing
         est.reset_stats()
@@ -194,10 +200,11 @@ def _train_curve(name, cfg, scene, budgets, eval_views, bench, save, log):
 
 def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, render_views: int,
               eval_views: int, trainer=None, log=print, dense_views: int | None = None,
-              compare_views: int = 2, no_skip_cfg=None) -> dict:
+              compare_views: int = 2, no_skip_cfg=None, repeats: int = 1) -> dict:
     """The whole benchmark; writes out/bench.json (after every stage, so a cut-off run keeps what it
     measured), out/bench.png and out/compare_NNN.png (write_comparisons), and returns the dict.
-    no_skip_cfg: the config of the run without skipping (default: cfg with the occupancy grid off)."""
+    no_skip_cfg: the config of the run without skipping (default: cfg with the occupancy grid off).
+    repeats: timed passes over the rendered views (the median pass is reported)."""
     out.mkdir(parents=True, exist_ok=True)
     bench = {"date": time.strftime("%Y-%m-%d %H:%M"), "scene": scene.name}
 
@@ -220,14 +227,15 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
     bench["steps"] = trainer.global_step
     bench["train_seconds"] = trainer.train_seconds
     log("bench: rendering test views (accelerated)")
-    bench["accelerated"] = time_render(trainer, "test", "accelerated", render_views)
+    bench["accelerated"] = time_render(trainer, "test", "accelerated", render_views, repeats)
     write_comparisons(trainer, out, compare_views)
     save()
     if trainer.estimator is not None and hasattr(trainer.estimator, "occupied_fraction"):
         bench["occupied_fraction"] = float(trainer.estimator.occupied_fraction())
     if compare_dense:
         log("bench: rendering test views (dense reference)")
-        bench["dense"] = time_render(trainer, "test", "dense", render_views if dense_views is None else dense_views)
+        bench["dense"] = time_render(trainer, "test", "dense", render_views if dense_views is None else dense_views,
+                                     repeats)
         acc, dense = bench["accelerated"], bench["dense"]
         bench["speedup"] = dense["ms_per_view"] / acc["ms_per_view"]
         k = dense["views"]  # PSNR loss on the views both renderers drew
@@ -267,6 +275,8 @@ def register(subparsers) -> None:
                    help="test views for the (slow) dense reference (default: --render-views)")
     p.add_argument("--compare-views", type=int, default=2,
                    help="test views written as ground truth | render | 4x error PNGs (default 2)")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="timed passes over the rendered views; the median is reported (default 3)")
     p.add_argument("--out", required=True, metavar="DIR", help="where bench.json and bench.png go")
     p.set_defaults(func=cmd_bench)
 
@@ -282,6 +292,8 @@ def cmd_bench(args) -> int:
         raise ConfigError(f"--budgets {args.budgets!r}: expected seconds separated by commas") from None
     if not budgets or budgets[0] <= 0:
         raise ConfigError("--budgets: every budget must be > 0 seconds")
+    if args.repeats < 1:
+        raise ConfigError(f"--repeats {args.repeats}: expected at least 1 timed pass")
     if args.no_skip_set and (args.run or not args.compare_dense):
         raise ConfigError("--no-skip-set configures the run without skipping: it needs --compare-dense "
                           "and a training bench (not --run)")
@@ -310,7 +322,8 @@ def cmd_bench(args) -> int:
         scene = scene_from_config(cfg, resolve_device(cfg.train.device))
         trainer = None
     bench = run_bench(cfg, scene, out, budgets, args.compare_dense, args.render_views, args.eval_views, trainer,
-                      dense_views=args.dense_views, compare_views=args.compare_views, no_skip_cfg=no_skip_cfg)
+                      dense_views=args.dense_views, compare_views=args.compare_views, no_skip_cfg=no_skip_cfg,
+                      repeats=args.repeats)
     acc = bench["accelerated"]
     print(f"bench ({bench['card']}): accelerated {acc['psnr']:.2f} dB, {acc['ms_per_view']:.1f} ms/view, "
           f"{acc['samples_per_ray']:.1f} samples/ray", end="")

@@ -11,13 +11,14 @@ def test_bench_compare_dense_writes_the_contract(tmp_path):
     out = tmp_path / "bench"
     rc, stdout, err = gridnerf("bench", "--scene", "sphere", "--config", "tiny", "--compare-dense",
                                "--budgets", "1,2", "--render-views", "2", "--dense-views", "1",
-                               "--eval-views", "1", "--device", "cpu", "--out", out)
+                               "--eval-views", "1", "--repeats", "3", "--device", "cpu", "--out", out)
     assert rc == 0, err
     bench = json.loads((out / "bench.json").read_text())
     for name in ("dense", "accelerated"):
         entry = bench[name]
         for key in ("psnr", "seconds", "samples_per_ray", "rays_per_second"):
             assert entry[key] > 0, (name, key)
+        assert len(entry["repeat_seconds"]) == 3 and entry["seconds"] == sorted(entry["repeat_seconds"])[1], name
     assert bench["dense"]["samples_per_ray"] > bench["accelerated"]["samples_per_ray"]
     assert 0 < bench["skipped_fraction"] < 1 and bench["speedup"] > 0
     acc = bench["accelerated"]  # where the accelerated samples go (counted on one view)
@@ -36,6 +37,7 @@ def test_bench_compare_dense_writes_the_contract(tmp_path):
 
 def test_bench_rejects_bad_budgets(tmp_path):
     assert_error(gridnerf("bench", "--scene", "sphere", "--budgets", "10,x", "--out", tmp_path / "b"), "--budgets")
+    assert_error(gridnerf("bench", "--scene", "sphere", "--repeats", "0", "--out", tmp_path / "b"), "--repeats")
     assert not (tmp_path / "b").exists()
 
 
