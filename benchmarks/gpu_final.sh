@@ -10,6 +10,8 @@
 # bench --run` on that run: accelerated against dense rendering, no training), "probe" (benchmarks/graph_probe.py:
 # which part of the step breaks a CUDA-graph capture, and where), "run" (a plain 40 s lego run into
 # /tmp/run_vis for render/profile, when the nerv part is not run). PACK=1 tars $OUT into one file.
+# EVAL_VIEWS (test views a budget point scores; 0 or 200 = the whole lego test set) and SWEEP_BUDGETS set the
+# graph sweep; BENCH_BEST=1 adds the last graph sweep's winner (kept in /tmp/last_sweep.json) to the bench.
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
 OUT=${OUT:-/tmp/out}
