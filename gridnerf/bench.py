@@ -136,7 +136,10 @@ def write_comparisons(trainer, out: Path, views: int = 2, split_name: str = "tes
 
 
 def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress=None) -> dict:
-    """Train one run and evaluate test PSNR when its training clock reaches each budget (seconds)."""
+    """Train one run and evaluate test PSNR when its training clock reaches each budget (seconds).
+    Each point also holds the training samples/s and rays/s so far (progress.SampleCounter: summed on the
+    device each step, read at the budget points)."""
+    from .progress import SampleCounter
     from .train import Trainer
 
     trainer = Trainer(cfg, scene)
@@ -150,18 +153,27 @@ def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress
     _sync(trainer.device)
     compile_seconds = time.perf_counter() - t0
     points = []
+    samples, rays = SampleCounter(trainer), [0]
+
+    def count(tr, loss):
+        samples.step()
+        rays[0] += tr.budget.rays if tr.budget is not None else cfg.train.batch_rays
+
     for budget in budgets:
         remaining = budget - trainer.train_seconds
         if remaining > 0:
-            trainer.train(steps=cfg.train.steps, max_seconds=remaining)
+            trainer.train(steps=cfg.train.steps, max_seconds=remaining, callback=count)
+        seconds = max(trainer.train_seconds, 1e-9)
+        train_samples = samples.read()  # a host read, outside the training clock
         result = trainer.evaluate("test", max_views=eval_views, with_ssim=False)
-        steps_per_s = trainer.global_step / max(trainer.train_seconds, 1e-9)
         points.append({"budget": budget, "seconds": trainer.train_seconds, "steps": trainer.global_step,
-                       "psnr": result.psnr, "steps_per_second": steps_per_s,
+                       "psnr": result.psnr, "steps_per_second": trainer.global_step / seconds,
+                       "samples_per_second": train_samples / seconds, "rays_per_second": rays[0] / seconds,
                        "samples_per_ray_eval": result.samples_per_ray,
                        "step_graph": trainer.step_graph.summary() if trainer.step_graph else None})
         if progress:
             progress(points[-1])
+    samples.close()
     return {"points": points, "compile_seconds": compile_seconds, "trainer": trainer}
 
 

@@ -27,6 +27,7 @@ def test_bench_compare_dense_writes_the_contract(tmp_path):
     for curve in bench["time_to_psnr"].values():
         assert [p["budget"] for p in curve] == [1.0, 2.0]
         assert all(p["seconds"] <= p["budget"] + 1.0 and p["steps"] > 0 for p in curve)
+        assert all(p["samples_per_second"] > p["rays_per_second"] > 0 for p in curve)  # training throughput
     assert (out / "bench.png").stat().st_size > 1000
     import imageio.v3 as iio
 
