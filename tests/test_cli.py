@@ -49,6 +49,17 @@ def copy_run(run: Path, dest: Path) -> Path:
 
 # --------------------------------------------------------------------------- round trip
 
+@pytest.mark.slow
+def test_demo_preset_trains_the_spheres_scene_past_28_db(tmp_path):
+    """Issue 2's end-to-end bar on the CPU: `gridnerf train --config demo` (the built-in `spheres` scene,
+    48 train / 8 held-out views at 64x64, 400 steps) scores >= 28 dB test PSNR (34.0 in `make demo`)."""
+    rc, _, err = gridnerf("train", "--config", "demo", "--device", "cpu", "--no-progress", "--out", tmp_path / "demo")
+    assert rc == 0, err
+    m = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    assert m["steps"] == 400 and len(m["per_view"]) == 8
+    assert m["psnr"] >= 28.0, m["psnr"]
+
+
 def test_train_writes_a_complete_run(tiny_run):
     for name in ("config.toml", "checkpoint.pt", "metrics.json", "train.log"):
         assert (tiny_run / name).is_file(), name

@@ -95,7 +95,8 @@ def test_composite_matches_twin(device, n_rays, max_samples, dtype, with_backgro
         assert torch.isfinite(a).all()
         torch.testing.assert_close(a, b, atol=tol, rtol=tol)
     grads_out = [torch.randn(t.shape, generator=gen, dtype=torch.float64).to(dtype).to(device) for t in out]
-    g_k = torch.autograd.grad(out, (sigma, rgb), grads_out)
+    with ops.poisoned_outputs():  # the backward kernel's gradient buffers start as NaN too
+        g_k = torch.autograd.grad(out, (sigma, rgb), grads_out)
     g_t = torch.autograd.grad(ref, (sigma, rgb), grads_out)
     gtol = 5e-5 if dtype == torch.float32 else 1e-10
     for a, b in zip(g_k, g_t):
@@ -126,7 +127,8 @@ def test_composite_ignores_trailing_padding(device, dtype):
     for a, b in zip(out, ref):
         torch.testing.assert_close(a, b, atol=tol, rtol=tol)
     grads_out = [torch.randn(t.shape, generator=gen, dtype=torch.float64).to(dtype).to(device) for t in out]
-    g_k = torch.autograd.grad(out, (sigma_p, rgb_p), grads_out)
+    with ops.poisoned_outputs():  # padding's gradients must be written (as zeros), not left unwritten
+        g_k = torch.autograd.grad(out, (sigma_p, rgb_p), grads_out)
     g_t = torch.autograd.grad(ref, (sigma, rgb), grads_out)
     s = sigma.shape[0]
     for a, b in zip(g_k, g_t):

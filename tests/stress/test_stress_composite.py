@@ -46,7 +46,8 @@ def run_both(sigma, rgb, t0, t1, idx, n_rays, bg=None, gen=None):
     gen = gen or torch.Generator().manual_seed(0)
     ups = [torch.rand(o.shape, generator=gen, dtype=torch.float64).to(o) for o in fast]
     if sigma.shape[0]:
-        torch.autograd.backward(fast, ups)
+        with ops.poisoned_outputs():  # the backward kernel's gradient buffers start as NaN too
+            torch.autograd.backward(fast, ups)
         # Gradients are checked against the float64 per-ray oracle (the twin's own float64 sums drift after
         # very opaque rays, see test_twin_float64_keeps_accuracy_after_opaque_rays).
         s3 = sigma.detach().double().clone().requires_grad_()
