@@ -21,10 +21,11 @@ def sh_encode(d: torch.Tensor, degree: int = 3) -> torch.Tensor:
     """Real spherical harmonics of unit directions d [N, 3] up to `degree` (0..3) -> [N, (degree+1)^2].
 
     One Warp launch (kernels/encoding.py) instead of ~50 elementwise torch ops, which matters in a
-    launch-bound training step; directions that need a gradient take the differentiable torch twin."""
+    launch-bound training step; directions that need a gradient, or calls inside ops.torch_twins(), take the
+    differentiable torch twin."""
     if not 0 <= degree <= 3:
         raise ValueError(f"sh degree must be 0..3, got {degree}")
-    if d.requires_grad and torch.is_grad_enabled():
+    if ops._TWINS or (d.requires_grad and torch.is_grad_enabled()):
         return sh_encode_torch(d, degree)
     d = d.contiguous()
     out = ops._alloc((d.shape[0], sh_dim(degree)), d)

@@ -16,6 +16,19 @@ from .kernels import composite as composite_kernels
 from .kernels import trilinear as trilinear_kernels
 
 _POISON = False
+_TWINS = False
+
+
+@contextlib.contextmanager
+def torch_twins():
+    """Within this block the field's Warp lookups (ops.trilinear, encoding.sh_encode) run their PyTorch
+    twins: reference.render_rays_dense is then plain PyTorch end to end, the oracle the tests use."""
+    global _TWINS
+    old, _TWINS = _TWINS, True
+    try:
+        yield
+    finally:
+        _TWINS = old
 
 
 @contextlib.contextmanager
@@ -150,6 +163,10 @@ def trilinear(grid: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
     """
     if coords.dtype != grid.dtype:
         raise TypeError(f"trilinear: coords dtype {coords.dtype} != grid dtype {grid.dtype}")
+    if _TWINS:
+        from .reference import trilinear_torch
+
+        return trilinear_torch(grid, coords)
     return _Trilinear.apply(grid, coords)
 
 

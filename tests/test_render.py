@@ -1,5 +1,8 @@
 """The accelerated render path against the dense reference on the same field and samples."""
+import pytest
 import torch
+
+from gridnerf import ops
 
 from gridnerf.data.rays import ray_aabb_intersect
 from gridnerf.field import VoxelField
@@ -28,7 +31,10 @@ def count_queries(field, sizes: list) -> None:
     field.query = counting_query
 
 
-def test_accelerated_equals_reference_fp32(device):
+@pytest.mark.parametrize("plain_reference", [False, True])
+def test_accelerated_equals_reference_fp32(device, plain_reference, monkeypatch):
+    """plain_reference: the dense reference runs the field's lookups through their PyTorch twins too
+    (ops.torch_twins), so no Warp kernel is shared between the two renders."""
     gen = torch.Generator().manual_seed(0)
     torch.manual_seed(0)
     aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], device=device)
@@ -39,7 +45,15 @@ def test_accelerated_equals_reference_fp32(device):
     step = 2 * 3 ** 0.5 / 128
     with torch.no_grad():
         fast = render_rays(field, o, d, aabb, step, bg)
-        ref = render_rays_dense(field, o, d, aabb, step, bg)
+        if plain_reference:
+            def no_warp(*args, **kwargs):
+                raise AssertionError("a Warp kernel ran inside ops.torch_twins()")
+
+            with monkeypatch.context() as m, ops.torch_twins():
+                m.setattr(ops, "launch", no_warp)
+                ref = render_rays_dense(field, o, d, aabb, step, bg)
+        else:
+            ref = render_rays_dense(field, o, d, aabb, step, bg)
     for name in ("rgb", "opacity", "depth"):
         a, b = getattr(fast, name), getattr(ref, name)
         assert torch.isfinite(a).all()
