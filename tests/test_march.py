@@ -126,6 +126,29 @@ def test_march_matches_brute_force(device, n_rays, res, levels, dtype):
         assert on_a_face(a ^ b, o, d, step, aabb, res)
 
 
+@pytest.mark.parametrize("res,levels", [((5, 7, 3), 3), ((16, 16, 16), 5), ((13, 9, 20), 4)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_degenerate_rays_match_brute_force_on_sparse_grids(device, res, levels, dtype):
+    """The degenerate rays (axis-aligned, inside, grazing, corner, missing, zero-length) through sparse
+    multi-level grids, where the kernel really skips: the twin's samples exactly (up to ties on a face),
+    finite, and some of those rays do cross occupied cells."""
+    gen = torch.Generator().manual_seed(sum(res) * 3 + levels)
+    bits, table, _ = occupancy_grid(res, levels, device, gen, fraction=0.4)
+    o, d = degenerate_rays(AABB, dtype)
+    o, d, aabb = o.to(device), d.to(device), AABB.to(dtype).to(device)
+    step = 0.0173
+    with ops.poisoned_outputs():
+        ray_idx, t0, t1, demand = march(o, d, aabb, bits, table, step)
+    ref_idx, ref_t0, ref_t1, ref_demand = reference.march_torch(o, d, aabb, bits, table, step)
+    assert int(ref_demand) > 0 and len(set(ref_idx.tolist())) >= 3
+    assert torch.isfinite(t0).all() and torch.isfinite(t1).all() and (ray_idx[1:] >= ray_idx[:-1]).all()
+    if torch.equal(ray_idx, ref_idx):
+        assert torch.equal(t0, ref_t0) and torch.equal(t1, ref_t1) and int(demand) == int(ref_demand)
+    else:  # only CUDA's fused multiply-add may move a midpoint across a face
+        a, b = sample_keys(ray_idx, t0, step), sample_keys(ref_idx, ref_t0, step)
+        assert len(a ^ b) <= 2 and on_a_face(a ^ b, o, d, step, aabb, res)
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_full_occupancy_gives_exactly_the_dense_samples(device, dtype):
     """With every cell occupied the march returns the dense reference's live samples, bit for bit: the
