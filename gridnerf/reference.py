@@ -146,3 +146,5 @@ def render_rays_dense(field, rays_o, rays_d, aabb, step: float, background=None,
     return RenderOutput.cat(outs)
 from .twins_visibility import *  # noqa: F401,F403,E402
 from .twins_occupancy import *  # noqa: F401,F403,E402
+from .encoding import sh_encode_torch  # noqa: F401,E402  (the SH kernel's twin)
+from .grid_adam import masked_adam_torch  # noqa: F401,E402  (the masked Adam kernel's twin)
