@@ -50,14 +50,37 @@ def copy_run(run: Path, dest: Path) -> Path:
 # --------------------------------------------------------------------------- round trip
 
 @pytest.mark.slow
-def test_demo_preset_trains_the_spheres_scene_past_28_db(tmp_path):
+def test_demo_preset_trains_spheres_past_28_db_and_skipping_keeps_its_psnr(tmp_path):
     """Issue 2's end-to-end bar on the CPU: `gridnerf train --config demo` (the built-in `spheres` scene,
-    48 train / 8 held-out views at 64x64, 400 steps) scores >= 28 dB test PSNR (34.0 in `make demo`)."""
+    48 train / 8 held-out views at 64x64, 400 steps) scores >= 28 dB test PSNR (34.0 in `make demo`).
+    Then issue 3's proof at the default occupancy threshold, over the test set: the accelerated and dense
+    renders >= 45 dB apart on average, and their mean PSNRs against ground truth within 0.1 dB (single
+    views differ by up to ~0.2 dB, the accelerated one better: it leaves out the faint fog of skipped cells)."""
     rc, _, err = gridnerf("train", "--config", "demo", "--device", "cpu", "--no-progress", "--out", tmp_path / "demo")
     assert rc == 0, err
     m = json.loads((tmp_path / "demo" / "metrics.json").read_text())
     assert m["steps"] == 400 and len(m["per_view"]) == 8
     assert m["psnr"] >= 28.0, m["psnr"]
+    from gridnerf.cli import load_run
+    from gridnerf.data.rays import camera_rays
+    from gridnerf.metrics import psnr
+    from gridnerf.reference import render_rays_dense
+    from gridnerf.rundir import RunDir
+
+    trainer = load_run(RunDir(tmp_path / "demo"), "cpu")
+    split, between, fast_gt, dense_gt = trainer.scene.test, [], [], []
+    for i in range(len(split)):
+        fast, _ = trainer.render_view(split, i)
+        o, d = camera_rays(split.cameras.c2w[i], split.cameras.intrinsics[i], split.cameras.width,
+                           split.cameras.height)
+        with torch.no_grad():
+            dense = render_rays_dense(trainer.field, o, d, trainer.aabb, trainer.eval_step_size,
+                                      trainer.background).rgb.reshape(fast.shape)
+        between.append(float(psnr(fast, dense)))
+        fast_gt.append(float(psnr(fast, split.images[i])))
+        dense_gt.append(float(psnr(dense, split.images[i])))
+    assert np.mean(between) >= 45.0, between
+    assert abs(np.mean(fast_gt) - np.mean(dense_gt)) <= 0.1, (fast_gt, dense_gt)
 
 
 def test_train_writes_a_complete_run(tiny_run):
