@@ -12,6 +12,17 @@ import numpy as np
 from gridnerf import cli
 
 
+def load_benchmark(name: str):
+    """benchmarks/NAME.py imported as a module (the folder is not a package)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def gridnerf(*args):
     """Run the CLI in-process: (exit status, stdout, stderr)."""
     out, err = io.StringIO(), io.StringIO()

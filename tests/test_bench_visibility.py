@@ -1,21 +1,15 @@
 """benchmarks/bench_visibility.py end to end on the analytic scene (tiny sizes): its JSON contract, and
 that its two brute-force marches (baked grid, field) agree with each other."""
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import pytest
-
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_visibility.py"
+from helpers import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_visibility", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_visibility")
 
 
 def test_bench_visibility_reports_head_grid_and_field_marches(bench, tmp_path, one_torch_thread):

@@ -1,23 +1,17 @@
 """benchmarks/profile_render.py on a tiny CPU run: its JSON names the time per view and the traced ops."""
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import pytest
 
-from helpers import gridnerf
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "profile_render.py"
+from helpers import gridnerf, load_benchmark
 
 
 def test_profile_render_reports_time_and_trace(tmp_path, one_cli_thread):
     run = tmp_path / "run"
     assert gridnerf("train", "--config", "tiny", "--steps", "10", "--no-progress", "--device", "cpu",
                     "--out", str(run))[0] == 0
-    spec = importlib.util.spec_from_file_location("profile_render", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_benchmark("profile_render")
     out = tmp_path / "profile.json"
     assert mod.main(["--run", str(run), "--views", "1", "--chunk", "300", "--device", "cpu", "--out", str(out),
                      "--variant", "rounds:round_samples=2", "--variant", "half:mlp_dtype=bfloat16;chunk=200"]) == 0

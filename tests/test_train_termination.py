@@ -1,21 +1,15 @@
 """benchmarks/train_termination.py on a tiny CPU run: the share of training samples behind the cutoff and
 the colour stage's time share."""
-import importlib.util
 import json
-from pathlib import Path
 
-from helpers import gridnerf
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "train_termination.py"
+from helpers import gridnerf, load_benchmark
 
 
 def test_train_termination_reports_the_samples_behind_the_cutoff(tmp_path, one_cli_thread):
     run = tmp_path / "run"
     assert gridnerf("train", "--config", "tiny", "--steps", "40", "--no-progress", "--device", "cpu",
                     "--out", str(run))[0] == 0
-    spec = importlib.util.spec_from_file_location("train_termination", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_benchmark("train_termination")
     out = tmp_path / "tt.json"
     assert mod.main(["--run", str(run), "--rays", "256", "--repeats", "2", "--device", "cpu", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
