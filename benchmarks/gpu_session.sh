@@ -3,8 +3,9 @@
 #   call 1: carry .gpu/warp.part1 .gpu/lego_a          -> bash benchmarks/gpu_session.sh stage1
 #   call 2: carry .gpu/warp.part2 .gpu/install-warp.sh .gpu/lego_t|.gpu/lego_b .gpu/pylib
 #                                                      -> bash benchmarks/gpu_session.sh stage2
-# The first 25 test views: lego_t in call 2. The whole 200-view test set: lego_b in call 2 and lego_c in
-# the next call (gpu_final.sh copies it): a call carries at most 64 MiB with the working tree.
+# The first 25 test views: lego_t in call 2. The whole 200-view test set: lego_b and lego_c in call 2
+# (63.3 MiB with the working tree, under the 64 MiB a call carries), or lego_c with the next call
+# (gpu_final.sh copies it too).
 #   call 3: bash benchmarks/gpu_session.sh run [ARGS...]  (or benchmarks/gpu_final.sh)
 # .gpu/lego_a holds lego_400's json files and train/; lego_t the first 25 test views with a
 # transforms_test.json trimmed to them (the bench evaluates the first 10); lego_b and lego_c, when
