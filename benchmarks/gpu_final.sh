@@ -11,7 +11,9 @@
 # which part of the step breaks a CUDA-graph capture, and where), "run" (a plain 40 s lego run into
 # /tmp/run_vis for render/profile, when the nerv part is not run). PACK=1 tars $OUT into one file.
 # EVAL_VIEWS (test views a budget point scores; 0 or 200 = the whole lego test set) and SWEEP_BUDGETS set the
-# graph sweep; BENCH_BEST=1 adds the last graph sweep's winner (kept in /tmp/last_sweep.json) to the bench.
+# graph sweep; BENCH_BEST=1 adds the winner of an earlier call's graph sweep (/tmp/last_sweep.json) to the
+# bench (the bench part runs before the graph part within one call). "termination" runs
+# benchmarks/train_termination.py on the run part's run (or PROFILE_RUN).
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
 OUT=${OUT:-/tmp/out}
@@ -21,10 +23,17 @@ for part in lego_c lego_t; do if [ -d .gpu/$part ]; then cp -r .gpu/$part/. /tmp
 rm -f /tmp/lego_400/transforms_val.json  # the carried json has no val images
 python3 -m pip install -q --no-deps --no-build-isolation --no-index --upgrade --target /tmp/site . 2>&1 | tail -2
 if [[ " $PARTS " == *" bench "* ]]; then
-  set -f  # list values such as field.upsample_steps=[1000,2000] are not globs
-  if [ -n "${BENCH_BEST:-}" ] && [ -f /tmp/last_sweep.json ]; then  # the last graph sweep's winner at its last budget
-    BEST_SETS=$(python3 -P benchmarks/sweep.py --best /tmp/last_sweep.json); echo "bench with the sweep's best: $BEST_SETS"
+  if [ -n "${BENCH_BEST:-}" ]; then  # the winner (at its last budget) of an earlier call's graph sweep
+    if [ -f /tmp/last_sweep.json ] && BEST_SETS=$(python3 -P benchmarks/sweep.py --best /tmp/last_sweep.json); then
+      echo "bench with the sweep's best: $BEST_SETS"
+    else
+      echo "BENCH_BEST: no graph sweep result in /tmp/last_sweep.json (run PARTS=graph in an earlier call); not benching"
+      PARTS=${PARTS/bench/}
+    fi
   fi
+fi
+if [[ " $PARTS " == *" bench "* ]]; then
+  set -f  # list values such as field.upsample_steps=[1000,2000] are not globs
   BUDGETS=${BUDGETS:-10,30,60,120} EVAL_VIEWS=${EVAL_VIEWS:-10} DENSE_VIEWS=${DENSE_VIEWS:-8} \
     timeout "${BENCH_S:-400}" bash benchmarks/gpu_bench.sh lego ${BENCH_ARGS:-} ${BEST_SETS:-}
   set +f
@@ -50,6 +59,7 @@ if [[ " $PARTS " == *" graph "* ]]; then
   set -f  # no globbing of list values such as field.upsample_steps=[1350,2700]
   for v in ${SWEEP_VARIANTS:-eager: graph:train.cuda_graph=true}; do variants+=(--variant "$v"); done
   set +f
+  rm -f /tmp/last_sweep.json  # a sweep cut off before its first variant leaves no stale winner behind
   timeout "${GRAPH_S:-240}" python3 -P benchmarks/sweep.py --data /tmp/lego_400 --config lego \
     --budgets "${SWEEP_BUDGETS:-30,60}" --eval-views "${EVAL_VIEWS:-10}" --profile "${PROFILE_STEPS:-20}" \
     "${variants[@]}" --out "$OUT/graph_sweep.json" 2>&1 | tee "$OUT/graph_sweep.log" | grep -v Warning \
@@ -64,6 +74,10 @@ fi
 if [[ " $PARTS " == *" render "* ]]; then  # accelerated vs dense rendering of the nerv part's run (no training)
   timeout "${RENDER_S:-90}" python3 -P -m gridnerf bench --run "${PROFILE_RUN:-/tmp/run_vis}" --compare-dense \
     --render-views 10 --dense-views "${DENSE_VIEWS:-4}" --compare-views 2 --budgets 1 --out "$OUT/render" 2>&1 | tail -3
+fi
+if [[ " $PARTS " == *" termination "* ]]; then  # would early termination pay in training? (on the run part's run)
+  timeout "${TERM_S:-90}" python3 -P benchmarks/train_termination.py --run "${PROFILE_RUN:-/tmp/run_vis}" \
+    --out "$OUT/train_termination.json" 2>&1 | grep -v Warning | tail -2
 fi
 if [[ " $PARTS " == *" profile "* ]]; then
   timeout "${PROFILE_S:-90}" python3 -P benchmarks/profile_render.py --run "${PROFILE_RUN:-/tmp/run_vis}" --views 3 \

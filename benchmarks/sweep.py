@@ -74,7 +74,8 @@ def main(argv=None) -> int:
         or [("base", [])]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    result = {"date": time.strftime("%Y-%m-%d %H:%M"), "variants": {}}
+    result = {"date": time.strftime("%Y-%m-%d %H:%M"), "config": args.config, "budgets": budgets,
+              "eval_views": args.eval_views, "variants": {}}
     scene = None
     for i, (name, sets) in enumerate(variants):
         cfg = resolve_config(args.config, sets + ["train.device=cuda" if torch.cuda.is_available() else

@@ -46,7 +46,8 @@ def synchronising_calls(fn, device: torch.device) -> list[str]:
             fn()
         finally:
             torch.cuda.set_sync_debug_mode("default")
-    return [str(w.message) for w in caught]
+    # torch also warns that the sync debug mode is a prototype: that notice is not a sync
+    return [str(w.message) for w in caught if "prototype feature" not in str(w.message)]
 
 
 def profile_tables(fn, device: torch.device, rows: int = 30, cpu_rows: int = 20) -> tuple[str, str]:
