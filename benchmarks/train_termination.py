@@ -22,15 +22,15 @@ import torch
 
 def _timed(fn, device: torch.device, repeats: int) -> float:
     """Median wall ms of fn() over `repeats` synchronised calls, after one warm-up call."""
+    from gridnerf.bench import _sync
+
     fn()
     times = []
     for _ in range(repeats):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
+        _sync(device)
         start = time.perf_counter()
         fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
+        _sync(device)
         times.append(1e3 * (time.perf_counter() - start))
     return sorted(times)[len(times) // 2]
 

@@ -23,6 +23,14 @@ def load_benchmark(name: str):
     return mod
 
 
+def train_tiny(run: Path, steps: int) -> Path:
+    """`gridnerf train --config tiny` for `steps` steps on the CPU into run (asserted to succeed)."""
+    rc, _, err = gridnerf("train", "--config", "tiny", "--steps", str(steps), "--no-progress", "--device", "cpu",
+                          "--out", str(run))
+    assert rc == 0, err
+    return run
+
+
 def gridnerf(*args):
     """Run the CLI in-process: (exit status, stdout, stderr)."""
     out, err = io.StringIO(), io.StringIO()

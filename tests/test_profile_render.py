@@ -4,13 +4,11 @@ import math
 
 import pytest
 
-from helpers import gridnerf, load_benchmark
+from helpers import load_benchmark, train_tiny
 
 
 def test_profile_render_reports_time_and_trace(tmp_path, one_cli_thread):
-    run = tmp_path / "run"
-    assert gridnerf("train", "--config", "tiny", "--steps", "10", "--no-progress", "--device", "cpu",
-                    "--out", str(run))[0] == 0
+    run = train_tiny(tmp_path / "run", 10)
     mod = load_benchmark("profile_render")
     out = tmp_path / "profile.json"
     assert mod.main(["--run", str(run), "--views", "1", "--chunk", "300", "--device", "cpu", "--out", str(out),

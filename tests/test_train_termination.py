@@ -4,7 +4,7 @@ import json
 import math
 
 import torch
-from helpers import gridnerf, load_benchmark
+from helpers import load_benchmark, train_tiny
 
 
 def behind_by_loop(sigma, t0, t1, idx, eps):
@@ -19,9 +19,7 @@ def behind_by_loop(sigma, t0, t1, idx, eps):
 
 
 def test_train_termination_reports_the_samples_behind_the_cutoff(tmp_path, one_cli_thread):
-    run = tmp_path / "run"
-    assert gridnerf("train", "--config", "tiny", "--steps", "60", "--no-progress", "--device", "cpu",
-                    "--out", str(run))[0] == 0
+    run = train_tiny(tmp_path / "run", 60)
     mod = load_benchmark("train_termination")
     out = tmp_path / "tt.json"
     assert mod.main(["--run", str(run), "--repeats", "2", "--device", "cpu", "--out", str(out)]) == 0
