@@ -123,7 +123,7 @@ def _run_setup(args, dev):
 
 def _analytic_setup(args, dev):
     from gridnerf.data.procedural import analytic_field, fibonacci_sphere, look_at
-    from gridnerf.data.rays import camera_rays
+    from gridnerf.rays import camera_rays
     from gridnerf.visibility import MarchGrid
 
     field = analytic_field("spheres")

@@ -68,7 +68,7 @@ def capture(trainer: Trainer, fn, mode: str = "global") -> dict:
         torch.cuda.synchronize()
         return {"ok": True}
     except Exception as err:  # noqa: BLE001
-        release_generators(trainer)
+        release_generators(trainer.generator, trainer.device)
         torch.cuda.synchronize()
         return {"ok": False, "stage": "capture", "error": failure_chain(err), "where": where(err)}
 

@@ -38,8 +38,8 @@ def _timed(fn, device: torch.device, repeats: int) -> float:
 def training_samples(trainer, rays_o: torch.Tensor, rays_d: torch.Tensor):
     """The training march of rays [R, 3] (every marched sample, no termination) and the field's decoding:
     -> (ray index [S] int64, t_start [S], t_end [S], sigma [S], geometry features [S, G], unit dirs [R, 3])."""
-    from gridnerf.data.rays import unit_directions
-    from gridnerf.occupancy import march
+    from gridnerf.rays import unit_directions
+    from gridnerf.ops import march
 
     est = trainer.estimator
     d = unit_directions(rays_d)
@@ -52,7 +52,7 @@ def training_samples(trainer, rays_o: torch.Tensor, rays_d: torch.Tensor):
 
 def behind_cutoff(sigma, t_start, t_end, ray_indices, n_rays: int, eps: float) -> torch.Tensor:
     """[S] bool: the samples in front of which the ray's transmittance is already below eps."""
-    from gridnerf.occupancy import transmittance_before
+    from gridnerf.sampling import transmittance_before
 
     return transmittance_before(sigma, t_start, t_end, ray_indices, n_rays) < eps
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from .data.rays import camera_rays
+from .rays import camera_rays
 from .metrics import psnr
 from .reference import render_rays_dense
 

@@ -10,10 +10,7 @@ Contents (a plain dict of tensors, numbers, strings, lists and dicts):
 """
 from __future__ import annotations
 
-import contextlib
 import io
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -21,44 +18,12 @@ import torch
 from torch import nn
 
 from .errors import CheckpointError
+from .files import atomic_write, atomic_write_bytes
 
 FORMAT = "gridnerf-checkpoint"
 VERSION = 1
 REQUIRED = ("format", "version", "field", "grid_resolution", "optimizer", "global_step", "train_seconds",
             "generator", "torch_rng", "config")
-
-
-# --------------------------------------------------------------------------- atomic files
-
-def _fsync_dir(folder: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def atomic_write(path: Path, write) -> None:
-    """Call write(binary file) on a temporary file in path's folder, fsync it, then rename it over path:
-    readers see the old file or the complete new one, never a truncated one."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(path.parent)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    atomic_write(path, lambda f: f.write(data))
 
 
 # --------------------------------------------------------------------------- save

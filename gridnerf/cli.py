@@ -417,7 +417,7 @@ def cmd_render(args) -> int:
     import imageio.v3 as iio
     import numpy as np
 
-    from .checkpoint import atomic_write_bytes
+    from .files import atomic_write_bytes
     from .data.types import Split
     from .rundir import RunDir
 

@@ -240,7 +240,7 @@ def loads(text: str, where: str = "") -> Config:
 
 def save_config(cfg: Config, path: Path) -> None:
     """Write the resolved config as TOML, atomically (tmp file + rename)."""
-    from .checkpoint import atomic_write_bytes
+    from .files import atomic_write_bytes
 
     atomic_write_bytes(Path(path), dumps(cfg).encode("utf-8"))
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import atomic_write, atomic_write_bytes
+from .files import atomic_write, atomic_write_bytes
 from .errors import GridNerfError
 
 

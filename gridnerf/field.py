@@ -8,16 +8,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import ops
-from .encoding import sh_dim, sh_encode
-
-
-def _as_res(resolution) -> tuple[int, int, int]:
-    if isinstance(resolution, int):
-        return (resolution,) * 3
-    res = tuple(int(r) for r in resolution)
-    if len(res) != 3:
-        raise ValueError(f"resolution needs 3 entries, got {resolution}")
-    return res
+from .ops import sh_dim, sh_encode
+from .types import as_resolution
 
 
 class VoxelField(nn.Module):
@@ -40,7 +32,7 @@ class VoxelField(nn.Module):
         self._extent = None  # host box extents [3] of a fitted grid, for shape_for()
         self.sh_degree = sh_degree
         self.density_shift = density_shift
-        res = _as_res(resolution)
+        res = as_resolution(resolution)
         self.grid = nn.Parameter(torch.empty(*res, feat_dim).uniform_(-init_scale, init_scale))
         self._set_voxel_scale()
         self.density_net = nn.Sequential(nn.Linear(feat_dim, hidden), nn.ReLU(inplace=True),
@@ -71,6 +63,11 @@ class VoxelField(nn.Module):
         self.fitted = bool(self._fitted)
         self._extent = (self.aabb[1] - self.aabb[0]).tolist() if self.fitted else None
         self._set_voxel_scale()  # the box or the grid may have changed
+
+    @property
+    def voxel_scale(self) -> torch.Tensor:
+        """The voxel scale buffer [3] (float64, (res - 1) / box size) as last derived: a graph reads it by address."""
+        return self._voxel_scale
 
     def _scale(self) -> torch.Tensor:
         """The voxel scale [3] (float64), re-derived when the grid was replaced (upsampled, moved)."""
@@ -116,7 +113,7 @@ class VoxelField(nn.Module):
     def upsample(self, resolution) -> None:
         """Coarse-to-fine: resample the grid (vertex aligned, trilinear) to a new resolution.
         The grid becomes a new Parameter, so optimisers holding the old one must be rebuilt."""
-        res = _as_res(resolution)
+        res = as_resolution(resolution)
         vol = self.grid.permute(3, 0, 1, 2)[None]
         new = F.interpolate(vol, size=res, mode="trilinear", align_corners=True)[0].permute(1, 2, 3, 0)
         self.grid = nn.Parameter(new.contiguous())  # to_voxel re-derives its scale for the new size

@@ -2,38 +2,13 @@
 Adam, kernels/optim.py); every other group is torch's fused Adam. The state has torch.optim.Adam's
 keys (step, exp_avg, exp_avg_sq), so checkpoints load either way.
 
-masked_adam(...) launches the kernel; masked_adam_torch(...) is its PyTorch twin (same signature).
+The update itself is `ops.masked_adam` (its twin `twins.masked_adam_torch`).
 """
 from __future__ import annotations
 
 import torch
 
-from .kernels import optim as optim_kernels
-from .ops import launch
-
-
-def masked_adam(param, grad, exp_avg, exp_avg_sq, lr, step, found_inf, beta1: float, beta2: float,
-                eps: float) -> None:
-    """In place on param, exp_avg, exp_avg_sq (float32, contiguous, any shape): Adam where grad != 0.
-    lr, step (the step count t, already counting this step), found_inf: [1] float32 device tensors."""
-    flat = [t.view(-1) for t in (param, grad, exp_avg, exp_avg_sq)]
-    if flat[0].numel():
-        launch(optim_kernels.masked_adam, flat[0].numel(), [*flat, lr, step, found_inf, float(beta1), float(beta2),
-                                                            float(eps)], [], param.device)
-
-
-def masked_adam_torch(param, grad, exp_avg, exp_avg_sq, lr, step, found_inf, beta1: float, beta2: float,
-                      eps: float) -> None:
-    """Twin of masked_adam: the same update by torch ops (torch.optim.Adam's arithmetic order)."""
-    on = (grad != 0) & (found_inf[0] <= 0)
-    m = torch.where(on, beta1 * exp_avg + (1 - beta1) * grad, exp_avg)
-    v = torch.where(on, beta2 * exp_avg_sq + (1 - beta2) * grad * grad, exp_avg_sq)
-    bias1 = 1 - beta1 ** step[0]
-    bias2 = 1 - beta2 ** step[0]
-    new = param - (lr[0] / bias1) * m / (torch.sqrt(v) / torch.sqrt(bias2) + eps)
-    param.copy_(torch.where(on, new, param))
-    exp_avg.copy_(m)
-    exp_avg_sq.copy_(v)
+from .ops import masked_adam
 
 
 class MaskedGridAdam(torch.optim.Adam):

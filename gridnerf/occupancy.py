@@ -1,7 +1,7 @@
 """Occupancy grid: a decayed-max density grid with a multi-level bitfield, and the skipping march.
 
-Functional core (Warp kernels, twins in gridnerf/twins_occupancy.py): `scatter_max`, `decayed_max`,
-`pack_bits`, `coarsen_bits`, `build_bitfield`, `march`. On top sits `OccupancyGrid`, an nn.Module (buffers,
+The functional core lives in `gridnerf.ops` (`scatter_max`, `decayed_max`, `pack_bits`, `coarsen_bits`,
+`build_bitfield`, `march`; twins in `gridnerf.twins`). Here sits `OccupancyGrid`, an nn.Module (buffers,
 so `.to(device)` and state dicts work) that reaches the user's network only through callbacks, as
 nerfacc's OccGridEstimator does, and `SampleBudget`, the adaptive ray count for a fixed sample buffer.
 Nothing in `OccupancyGrid.update` or in `sample` with grad enabled reads a device value on the host.
@@ -11,149 +11,18 @@ from __future__ import annotations
 import math
 
 import torch
-import warp as wp
 from torch import nn
 
-from .data.rays import ray_aabb_intersect, project
-from .kernels import march as march_kernels
-from .kernels import occupancy as occ_kernels
-from .ops import _alloc, launch
-from .reference import sanitize_optical_depth, segment_offsets
-from .twins_occupancy import build_bitfield_torch, unpack_bits_torch
+from .ops import build_bitfield, decayed_max, level_table, march, scatter_max
+from .rays import project, ray_aabb_intersect
+from .sampling import optical_depth_before, transmittance_before
+from .twins import build_bitfield_torch, unpack_bits_torch
+from .types import as_resolution
 
 ROUND_GROWTH = 2  # each rendering round takes this many times the samples a ray of the one before
 
 UNSEEN = -1.0  # density of a cell no training camera sees: never updated, never occupied
 _EVAL_CHUNK = 1 << 18  # points per density_fn call in update()
-
-
-def level_table(resolution, n_levels: int):
-    """Rows (res_x, res_y, res_z, byte offset) of every level, finest first, and the total byte count."""
-    rows, offset = [], 0
-    for level in range(n_levels):
-        r = tuple(-(-int(s) // 2 ** level) for s in resolution)
-        rows.append((*r, offset))
-        offset += -(-(r[0] * r[1] * r[2]) // 8)
-    return rows, offset
-
-
-def _scalar(value: float, dtype: torch.dtype):
-    return wp.float64(value) if dtype == torch.float64 else wp.float32(value)
-
-
-def scatter_max(indices: torch.Tensor, values: torch.Tensor, n_cells: int) -> torch.Tensor:
-    """Per-cell maximum of sampled values: indices [N] int32, values [N] float32 -> fresh [n_cells] float32,
-    -1 where no sample fell."""
-    fresh = torch.full((n_cells,), -1.0, dtype=torch.float32, device=values.device)
-    if indices.shape[0]:
-        launch(occ_kernels.scatter_max, indices.shape[0], [indices.int().contiguous(), values.float().contiguous()],
-               [fresh], values.device)
-    return fresh
-
-
-def decayed_max(density: torch.Tensor, fresh: torch.Tensor, decay: float) -> torch.Tensor:
-    """[C] float32: max(density * decay, fresh) where density >= 0 (seen) and fresh >= 0 (sampled), else density."""
-    out = _alloc(density.shape, density)
-    if density.shape[0]:
-        launch(occ_kernels.decayed_max, density.shape[0], [density.contiguous(), fresh.contiguous(), float(decay)],
-               [out], density.device)
-    return out
-
-
-def pack_bits(density: torch.Tensor, threshold: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """density [C] float32, threshold [1] float32 (device) -> bitfield [ceil(C / 8)] uint8 (bit set where
-    density > threshold). `out` may be a view into a larger bitfield."""
-    density = density.reshape(-1).contiguous()
-    n = density.shape[0]
-    out = _alloc((-(-n // 8),), density, torch.uint8) if out is None else out
-    if out.shape[0]:
-        launch(occ_kernels.pack_bits, out.shape[0], [density, threshold.float().contiguous(), n], [out],
-               density.device)
-    return out
-
-
-def coarsen_bits(fine: torch.Tensor, fine_res, out: torch.Tensor | None = None) -> torch.Tensor:
-    """A level's bitfield for cells [rx, ry, rz] -> the next coarser level (ceil(r / 2) per axis), a coarse cell
-    occupied if any child is. `out` may be a view into a larger bitfield."""
-    fx, fy, fz = (int(r) for r in fine_res)
-    cx, cy, cz = -(-fx // 2), -(-fy // 2), -(-fz // 2)
-    out = _alloc((-(-(cx * cy * cz) // 8),), fine) if out is None else out
-    if out.shape[0]:
-        launch(occ_kernels.coarsen_bits, out.shape[0], [fine.contiguous(), fx, fy, fz, cx, cy, cz], [out], fine.device)
-    return out
-
-
-def build_bitfield(density: torch.Tensor, threshold: torch.Tensor, n_levels: int) -> torch.Tensor:
-    """density [X, Y, Z], threshold [1] -> every level's bitfield, concatenated (finest first) [bytes] uint8."""
-    rows, total = level_table(density.shape, n_levels)
-    bits = _alloc((total,), density, torch.uint8)
-    ends = [row[3] for row in rows[1:]] + [total]
-    pack_bits(density, threshold, bits[rows[0][3]:ends[0]])
-    for level in range(1, n_levels):
-        coarsen_bits(bits[rows[level - 1][3]:ends[level - 1]], rows[level - 1][:3], bits[rows[level][3]:ends[level]])
-    return bits
-
-
-def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | None = None,
-          k_from: torch.Tensor | None = None, limit: int = 0, with_resume: bool = False):
-    """Skipping march through the occupancy bitfield (one Warp thread per ray, count then write pass).
-
-    rays_o, rays_d: [R, 3] (float32 or float64); aabb: [2, 3] grid box; bitfield: [bytes] uint8 of every
-    level; levels: [L, 4] int32 device table (see `level_table`). Samples are [k*step, (k+1)*step] with the
-    midpoint in the box and in an occupied cell (kernels/march.py), sorted by ray.
-    Returns (ray_indices [S] int32, t_start [S], t_end [S], demand [] int64 = samples before truncation).
-    capacity None: S is the exact total (one host sync). capacity int: S = capacity and no host sync; samples
-    past it are dropped and unused slots get ray index R (a dummy ray) and t_start = t_end = 0.
-    Rounds (rendering): k_from [R] int32 starts ray r's march at sample k_from[r] (-1: at the box), and
-    limit > 0 takes at most that many samples a ray; with_resume adds resume [R] int32 to the result, the
-    k of each ray's first sample left out by the limit (-1: none left), the next round's k_from.
-    """
-    n, dev, dt = rays_o.shape[0], rays_o.device, rays_o.dtype
-    rays_o = rays_o.contiguous()
-    rays_d = rays_d.to(dt).contiguous()
-    aabb = aabb.to(dt).contiguous()
-    none = torch.empty(0, dtype=torch.int32, device=dev)  # the kernels' "no rounds": no fill in a training step
-    head = [rays_o, rays_d, aabb, bitfield.contiguous(), levels, levels.shape[0], _scalar(step, dt),
-            none if k_from is None else k_from.int().contiguous(), int(limit)]
-    counts = _alloc((n,), rays_o, torch.int32)
-    resume = _alloc((n,), rays_o, torch.int32) if with_resume else none
-    if n:
-        launch(march_kernels.march_count, n, head, [counts, resume], dev)
-    csum = torch.cumsum(counts, 0, dtype=torch.int64)
-    demand = csum[-1] if n else torch.zeros((), dtype=torch.int64, device=dev)
-    if capacity is None:
-        capacity = int(demand)
-        ray_indices = _alloc((capacity,), rays_o, torch.int32)
-        t_start = _alloc((capacity,), rays_o)
-        t_end = _alloc((capacity,), rays_o)
-    else:
-        ray_indices = torch.full((capacity,), n, dtype=torch.int32, device=dev)
-        t_start = torch.zeros(capacity, dtype=dt, device=dev)
-        t_end = torch.zeros(capacity, dtype=dt, device=dev)
-    offsets = torch.clamp(csum - counts, max=capacity).to(torch.int32)
-    if n:
-        launch(march_kernels.march_write, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
-    if with_resume:
-        return ray_indices, t_start, t_end, demand, resume
-    return ray_indices, t_start, t_end, demand
-
-
-def optical_depth_before(sigma, t_start, t_end, ray_indices, n_rays: int):
-    """Optical depth in front of each packed sample (exclusive per ray) [S] and each ray's total [n_rays],
-    float64, by the composite's tau rule."""
-    tau = sanitize_optical_depth(sigma, t_end - t_start).double()
-    csum = torch.cumsum(tau, 0)
-    seg = torch.cat([csum.new_zeros(1), csum])[segment_offsets(ray_indices, n_rays)]  # [n_rays + 1]
-    return torch.clamp(csum - tau - seg[:-1][ray_indices.long()], min=0.0), seg[1:] - seg[:-1]
-
-
-def transmittance_before(sigma, t_start, t_end, ray_indices, n_rays: int) -> torch.Tensor:
-    """Transmittance [S] in front of each packed sample (exclusive per ray), by the composite's tau rule."""
-    return torch.exp(-optical_depth_before(sigma, t_start, t_end, ray_indices, n_rays)[0])
-
-
-def _as_res(resolution) -> tuple[int, int, int]:
-    return (int(resolution),) * 3 if isinstance(resolution, int) else tuple(int(r) for r in resolution)
 
 
 class OccupancyGrid(nn.Module):
@@ -175,7 +44,7 @@ class OccupancyGrid(nn.Module):
                  seed: int = 0, tighten_step: int = 0, round_samples: int = 0):
         super().__init__()
         aabb = aabb.detach().float().clone()
-        res = _as_res(resolution)
+        res = as_resolution(resolution)
         self.step = step if step is not None else math.sqrt(3.0) * float((aabb[1] - aabb[0]).max()) / 1024
         self.n_levels = max(1, min(int(levels), 1 + int(math.log2(max(res)))))
         self.update_every = update_every

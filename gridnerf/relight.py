@@ -335,7 +335,7 @@ def relight_rays(field, rays_o, rays_d, aabb, step: float, light: Light, visibil
 def relight_view(field, c2w, intrinsics, width: int, height: int, aabb, step: float, light: Light, visibility,
                  **kwargs) -> torch.Tensor:
     """One camera -> image [H, W, 3] in [0, 1]."""
-    from .data.rays import camera_rays
+    from .rays import camera_rays
 
     o, d = camera_rays(c2w, intrinsics, width, height)
     return relight_rays(field, o, d, aabb, step, light, visibility, **kwargs).reshape(height, width, 3).clamp(0, 1)

@@ -38,12 +38,13 @@ import torch
 from torch import nn
 
 from . import ops
-from .data.rays import camera_rays, pixel_rays, project, unit_directions
-from .field import VoxelField, _as_res, default_step, grid_tv
+from .rays import camera_rays, pixel_rays, project, unit_directions
+from .field import VoxelField, default_step, grid_tv
+from .types import as_resolution
 from .metrics import psnr, ssim
 from .occupancy import OccupancyGrid, SampleBudget
 from .ops import composite
-from .ops_visibility import vertex_points
+from .density_grid import vertex_points
 from .render import packed_samples
 from .relight import (Surface, camera_surface, density_normals, direct_light, head_visibility, march_visibility,
                       shade)
@@ -185,7 +186,7 @@ class SdfRelightField(nn.Module):
                  init_shape: str = "box", init_size: float = 0.9, beta: float = 0.1, init_scale: float = 0.1):
         super().__init__()
         self.register_buffer("aabb", aabb.detach().clone().float())
-        res = _as_res(resolution)
+        res = as_resolution(resolution)
         self.sdf = nn.Parameter(_init_sdf(vertex_points(self.aabb, res), init_shape, init_size)[..., None])
         self.grid = nn.Parameter(torch.empty(*res, feat_dim, device=self.aabb.device).uniform_(-init_scale, init_scale))
         self._set_res()
@@ -243,7 +244,7 @@ class SdfRelightField(nn.Module):
     @torch.no_grad()
     def upsample(self, resolution) -> None:
         """Resample both grids (vertex aligned, trilinear); they become new Parameters."""
-        res = _as_res(resolution)
+        res = as_resolution(resolution)
         for name in ("sdf", "grid"):
             g = getattr(self, name)
             new = torch.nn.functional.interpolate(g.permute(3, 0, 1, 2)[None], size=res, mode="trilinear",

@@ -4,9 +4,9 @@ from __future__ import annotations
 import torch
 
 from .config import MLP_DTYPE_NAMES
-from .data.rays import unit_directions
+from .rays import unit_directions
 from .ops import composite
-from .reference import live_samples, uniform_samples
+from .sampling import live_samples, uniform_samples
 from .types import RenderOutput
 
 # render.mlp_dtype -> the autocast dtype (None: float32, no autocast)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from .config import Config
 from .configfile import config_diff, read_config, save_config
-from .checkpoint import atomic_write_bytes
+from .files import atomic_write_bytes
 from .errors import ConfigError, GridNerfError
 
 CONFIG = "config.toml"

@@ -1,4 +1,7 @@
-"""The training step's device work captured as one CUDA graph and replayed (Trainer, train.cuda_graph).
+"""A training step's device work captured as one CUDA graph and replayed (train.cuda_graph).
+
+StepGraph knows nothing of the trainer: it is given the step as a callable (`device_step(n_rays) ->
+(rays_o, rays_d, RenderOutput, loss)`) and the few things a capture must watch (see `GraphedStep`).
 
 A graph replay launches the step's ~140 kernels at once (session 3's H100 step was launch-bound: 10 ms of
 host time for 4 ms of GPU work; since launches are recorded, the graph gains 5-12% on lego, session 6).
@@ -18,7 +21,8 @@ The eager step stays the reference: tests/test_step_graph.py compares the two on
 from __future__ import annotations
 
 import math
-import weakref
+from dataclasses import dataclass
+from typing import Callable
 
 import torch
 
@@ -27,29 +31,44 @@ MAX_CAPTURES = 16       # past this many captures in one run, stay eager (the pl
 EAGER_BEFORE_CAPTURE = 2  # eager steps after a change: the optimiser's state must exist before capture
 
 
-def unsupported_reason(trainer) -> str | None:
-    """Why `trainer` cannot replay its step as a graph (None: it can)."""
-    from .train import Trainer
-
-    if not trainer.cfg.train.cuda_graph:
+def unsupported_reason(enabled: bool, device: torch.device, has_estimator: bool,
+                       reduces_gradients: bool) -> str | None:
+    """Why a step cannot be replayed as a graph (None: it can)."""
+    if not enabled:
         return "train.cuda_graph is off"
-    if trainer.device.type != "cuda":
+    if device.type != "cuda":
         return "not on CUDA"
-    if trainer.estimator is None:
+    if not has_estimator:
         return "uniform marching sizes its sample buffer on the host"
-    if type(trainer).reduce_gradients is not Trainer.reduce_gradients:
+    if reduces_gradients:
         return "data-parallel gradient reduction"
     if not hasattr(torch.cuda.CUDAGraph, "register_generator_state"):
         return "this torch cannot register a generator with a graph"
     return None
 
 
+@dataclass
+class GraphedStep:
+    """What a StepGraph replays and watches. device_step(n_rays) runs one step's device work; refs() lists
+    what the graph reads by address that Python may rebind (grid, optimiser, learning rates...); ready()
+    says whether a capture may happen now (e.g. past the occupancy warm-up); estimator and budget are the
+    occupancy grid (its bitfield, capacity and demand) and the sample budget (granule, max_samples)."""
+    device_step: Callable[[int], tuple]
+    refs: Callable[[], tuple]
+    ready: Callable[[], bool]
+    estimator: object
+    budget: object
+    generator: torch.Generator
+    device: torch.device
+    full_batch: int
+
+
 class StepGraph:
     """step(n_rays, capacity) -> (rays_o, rays_d, RenderOutput, loss) of one training step, replayed from
     a CUDA graph when the captured one still fits, else run eagerly (capturing when it may)."""
 
-    def __init__(self, trainer):
-        self._trainer = weakref.ref(trainer)  # the trainer owns this: no cycle keeping a dropped run's memory
+    def __init__(self, spec: GraphedStep):
+        self.spec = spec
         self.graph = None
         self.static = None
         self.rays = self.capacity = 0
@@ -62,21 +81,15 @@ class StepGraph:
         self._demand = None
         self._stream = None  # warm-up and capture stream (one, kept: Warp's stream cache knows it)
 
-    @property
-    def trainer(self):
-        return self._trainer()
-
     def _current_refs(self) -> tuple:
-        t = self.trainer
-        # everything the graph reads by address that Python may rebind (lr: _apply_lr; voxel scale: the field)
-        return (t.field.grid, t.optimizer, t.estimator.levels, t.estimator.aabb, t.field._voxel_scale,
-                *(g["lr"] for g in t.optimizer.param_groups))
+        est = self.spec.estimator
+        return (est.levels, est.aabb, *self.spec.refs())
 
     def _fits(self, n_rays: int, capacity: int) -> bool:
         refs = self._current_refs()
         return (n_rays == self.rays and capacity <= self.capacity and len(refs) == len(self._refs)
                 and all(a is b for a, b in zip(refs, self._refs))
-                and self.trainer.estimator.bitfield.shape == self._bitfield.shape)
+                and self.spec.estimator.bitfield.shape == self._bitfield.shape)
 
     def drop(self) -> None:
         self.graph = self.static = self._bitfield = self._demand = None
@@ -84,12 +97,10 @@ class StepGraph:
         self.eager_steps = 0
 
     def _may_capture(self, n_rays: int) -> bool:
-        t = self.trainer
-        return (self.failure is None and self.captures < MAX_CAPTURES and n_rays == t.cfg.train.batch_rays
-                and self.eager_steps >= EAGER_BEFORE_CAPTURE and t.global_step >= t.estimator.warmup_steps)
+        return (self.failure is None and self.captures < MAX_CAPTURES and n_rays == self.spec.full_batch
+                and self.eager_steps >= EAGER_BEFORE_CAPTURE and self.spec.ready())
 
     def step(self, n_rays: int, capacity: int):
-        t = self.trainer
         if self.graph is not None and not self._fits(n_rays, capacity):
             self.drop()
         if self.graph is None:
@@ -97,7 +108,7 @@ class StepGraph:
                 return self._capture(n_rays, capacity)
             self.eager_steps += 1
             return self._eager(n_rays)
-        est = t.estimator
+        est = self.spec.estimator
         if est.bitfield is not self._bitfield:  # an occupancy update built a new one
             self._bitfield.copy_(est.bitfield)
             est.bitfield = self._bitfield
@@ -113,44 +124,44 @@ class StepGraph:
         alive across steps, tied to the stream it was made on; one made on the legacy default stream makes
         the captured backward sync with that stream, which a capture refuses ("operation would make the
         legacy stream depend on a capturing blocking stream", the failure of the first H100 runs)."""
-        t = self.trainer
-        main = torch.cuda.current_stream(t.device)
+        spec = self.spec
+        main = torch.cuda.current_stream(spec.device)
         if self._stream is None:
-            self._stream = torch.cuda.Stream(t.device)
+            self._stream = torch.cuda.Stream(spec.device)
         side = self._stream
         side.wait_stream(main)
         with torch.cuda.stream(side):
-            result = t._device_step(n_rays)
+            result = spec.device_step(n_rays)
         main.wait_stream(side)
         o, d, out, loss = result
-        for x in (o, d, out.rgb, out.opacity, out.depth, out.samples_per_ray, loss, t.estimator.demand):
+        for x in (o, d, out.rgb, out.opacity, out.depth, out.samples_per_ray, loss, spec.estimator.demand):
             x.record_stream(main)  # side-stream blocks, read on the main stream from here on
         return result
 
     def _capture(self, n_rays: int, capacity: int):
         """One eager step on a side stream (a real step, and the capture's warm-up), then record the next."""
-        t = self.trainer
-        est = t.estimator
-        granule = t.budget.granule
-        cap = int(min(t.budget.max_samples, granule * math.ceil(GRAPH_HEADROOM * capacity / granule)))
+        spec = self.spec
+        est = spec.estimator
+        granule = spec.budget.granule
+        cap = int(min(spec.budget.max_samples, granule * math.ceil(GRAPH_HEADROOM * capacity / granule)))
         est.capacity = cap
         result = self._eager(n_rays)  # also the capture's warm-up, on the stream it is captured on
-        main, side = torch.cuda.current_stream(t.device), self._stream
+        main, side = torch.cuda.current_stream(spec.device), self._stream
         eager_demand = est.demand
         self.captures += 1
         graph = torch.cuda.CUDAGraph()
         try:
-            graph.register_generator_state(t.generator)
+            graph.register_generator_state(spec.generator)
             # the outer context restores the main stream even when capture_end raises (torch.cuda.graph's
             # __exit__ then skips its own stream restore)
             with torch.cuda.stream(main), torch.cuda.graph(graph, stream=side):
-                static = t._device_step(n_rays)
+                static = spec.device_step(n_rays)
         except Exception as err:  # noqa: BLE001 (any capture failure: train on eagerly, say why once)
             self.failure = failure_chain(err)
             self.drop()
             est.demand = eager_demand  # not the failed capture's (never computed) count
-            release_generators(t)
-            torch.cuda.synchronize(t.device)
+            release_generators(spec.generator, spec.device)
+            torch.cuda.synchronize(spec.device)
             return result
         self.graph, self.static = graph, static
         self.rays, self.capacity = n_rays, cap
@@ -179,11 +190,11 @@ def failure_chain(err: BaseException) -> str:
     return " | then ".join(reversed(chain))
 
 
-def release_generators(trainer) -> None:
+def release_generators(generator: torch.Generator, device: torch.device) -> None:
     """After a failed capture: torch puts the generators registered with a graph (the trainer's, and the
     device's default one, which every capture registers) back out of capture mode only when capture_end
     succeeds, and every later random draw on them raises "Offset increment outside graph capture". A
     fresh copy of each one's state (seed and offset kept, not capturing) lets training go on eagerly."""
-    index = trainer.device.index if trainer.device.index is not None else torch.cuda.current_device()
-    for gen in (trainer.generator, torch.cuda.default_generators[index]):
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    for gen in (generator, torch.cuda.default_generators[index]):
         gen.graphsafe_set_state(gen.clone_state())

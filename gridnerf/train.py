@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -10,7 +11,7 @@ import torch
 from .config import Config
 from .errors import GridNerfError
 
-from .data.rays import camera_rays, pixel_rays
+from .rays import camera_rays, pixel_rays
 from .data.types import SceneData, Split
 from .field import VoxelField, default_step, grid_tv
 from .metrics import psnr, ssim
@@ -18,7 +19,7 @@ from .occupancy import OccupancyGrid, SampleBudget
 from .render import render_rays
 from .types import RenderOutput
 from .grid_adam import MaskedGridAdam
-from .step_graph import StepGraph, unsupported_reason
+from .step_graph import GraphedStep, StepGraph, unsupported_reason
 from .visibility import JointDistillation
 
 
@@ -96,10 +97,25 @@ class Trainer:
         self._step_index = torch.zeros((), device=self.device)  # global_step on the device (graph-safe)
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.train.seed)
         # CUDA-graph replay of the step (gridnerf/step_graph.py); None where it cannot run, and why
-        self.step_graph_reason = unsupported_reason(self)
-        self.step_graph = StepGraph(self) if self.step_graph_reason is None else None
+        self.step_graph_reason = unsupported_reason(cfg.train.cuda_graph, self.device, self.estimator is not None,
+                                                    type(self).reduce_gradients is not Trainer.reduce_gradients)
+        self.step_graph = StepGraph(self._graphed_step()) if self.step_graph_reason is None else None
         self._build_optimizer()
         self.visibility = JointDistillation.from_trainer(self)  # [visibility] enabled: the head, else None
+
+    def _graphed_step(self) -> GraphedStep:
+        """The step and what its graph watches. The callables hold the trainer weakly: the trainer owns the
+        graph, and a cycle would keep a dropped run's memory alive."""
+        me = weakref.ref(self)
+
+        def refs():  # rebound by upsampling (grid, optimiser), _apply_lr (learning rates), the field's scale
+            t = me()
+            return (t.field.grid, t.optimizer, t.field.voxel_scale, *(g["lr"] for g in t.optimizer.param_groups))
+
+        return GraphedStep(device_step=lambda n: me()._device_step(n), refs=refs,
+                           ready=lambda: me().global_step >= me().estimator.warmup_steps,
+                           estimator=self.estimator, budget=self.budget, generator=self.generator,
+                           device=self.device, full_batch=self.cfg.train.batch_rays)
 
     def _resolution_schedule(self) -> list[tuple[int, int]]:
         """[(step, resolution)]: geometric growth from initial_resolution to resolution."""

@@ -30,3 +30,13 @@ class Surface:
     opacity: torch.Tensor
     point: torch.Tensor
     normal: torch.Tensor
+
+
+def as_resolution(resolution) -> tuple[int, int, int]:
+    """An int or a triple -> a triple of ints (a grid's cells or vertices per axis)."""
+    if isinstance(resolution, int):
+        return (resolution,) * 3
+    res = tuple(int(r) for r in resolution)
+    if len(res) != 3:
+        raise ValueError(f"resolution needs 3 entries, got {resolution}")
+    return res

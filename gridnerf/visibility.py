@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .ops_visibility import density_grid, head_input_width, head_inputs, occupancy_from_density, visibility_march
+from .density_grid import density_grid, occupancy_from_density
+from .ops import head_input_width, head_inputs, visibility_march
 
 
 class VisibilityHead(nn.Module):
@@ -47,7 +48,7 @@ class VisibilityHead(nn.Module):
         # the probe's density grid [X, Y, Z, 1] and its spacing h (0-d); a 2^3 zero grid until set_probe
         self.register_buffer("probe_density", torch.zeros(2, 2, 2, 1))
         self.register_buffer("probe_step", torch.zeros(()))
-        self.register_buffer("_probe_voxel", self.aabb[1] - self.aabb[0], persistent=False)  # [3]
+        self.register_buffer("probe_voxel", self.aabb[1] - self.aabb[0], persistent=False)  # [3]
         n_in = head_input_width(feat_dim, dir_freqs, pos_freqs, probe_samples)
         mods, width = [], n_in
         for _ in range(layers):
@@ -71,12 +72,12 @@ class VisibilityHead(nn.Module):
         dens = density.detach().float().reshape(*density.shape[:3], 1).contiguous().to(self.aabb.device)
         self.probe_density = dens.clone() if copy else dens
         self._set_probe_voxel()
-        self.probe_step = (self.probe_spacing * self._probe_voxel.min()).reshape(())
+        self.probe_step = (self.probe_spacing * self.probe_voxel.min()).reshape(())
 
     def _set_probe_voxel(self) -> None:
         # divisors are python numbers: a tensor of the shape built on the device would be a host copy
         ext = self.aabb[1] - self.aabb[0]
-        self._probe_voxel = torch.stack([ext[i] / max(1, self.probe_density.shape[i] - 1) for i in range(3)])
+        self.probe_voxel = torch.stack([ext[i] / max(1, self.probe_density.shape[i] - 1) for i in range(3)])
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # the probe grid's shape follows the snapshot it was set from, not the constructor
@@ -93,7 +94,7 @@ class VisibilityHead(nn.Module):
         """(MLP input [N, n_in], box-exit distance t_exit [N]) of points x and unit directions w [N, 3] in the
         head's dtype, from one Warp kernel (ops_visibility.head_inputs; twin: twins_visibility.head_inputs_torch)."""
         return head_inputs(self.grid, x, w, self.aabb, self.dir_freqs, self.pos_freqs, self.probe_samples,
-                           self.probe_density, self.probe_step, self._probe_voxel)
+                           self.probe_density, self.probe_step, self.probe_voxel)
 
     def forward(self, x: torch.Tensor, w: torch.Tensor):
         in_dtype = x.dtype
@@ -450,7 +451,7 @@ def save_head(head: VisibilityHead, vc, path, extra: dict | None = None) -> None
     import dataclasses
     import io
 
-    from .checkpoint import atomic_write_bytes
+    from .files import atomic_write_bytes
 
     buf = io.BytesIO()
     torch.save({"format": "gridnerf-visibility", "version": 1,

@@ -175,7 +175,7 @@ def cmd_relight(args) -> int:
     import numpy as np
     import torch
 
-    from .checkpoint import atomic_write_bytes
+    from .files import atomic_write_bytes
     from .cli import load_run, write_video
     from .errors import GridNerfError
     from .relight import head_visibility, light_orbit, march_visibility, parse_light, relight_view

@@ -7,7 +7,8 @@ import pickle
 import pytest
 import torch
 
-from gridnerf.checkpoint import (atomic_write, atomic_write_bytes, checkpoint_config, load_checkpoint,
+from gridnerf.files import atomic_write, atomic_write_bytes
+from gridnerf.checkpoint import (checkpoint_config, load_checkpoint,
                                  restore_trainer, save_checkpoint)
 from gridnerf.configfile import resolve_config
 from gridnerf.errors import CheckpointError

@@ -62,7 +62,7 @@ def test_demo_preset_trains_spheres_past_28_db_and_skipping_keeps_its_psnr(tmp_p
     assert m["steps"] == 400 and len(m["per_view"]) == 8
     assert m["psnr"] >= 28.0, m["psnr"]
     from gridnerf.cli import load_run
-    from gridnerf.data.rays import camera_rays
+    from gridnerf.rays import camera_rays
     from gridnerf.metrics import psnr
     from gridnerf.reference import render_rays_dense
     from gridnerf.rundir import RunDir

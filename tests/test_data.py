@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from gridnerf.data import SCENES, analytic_field, load_blender, load_nerfstudio, load_scene, make_procedural_scene
-from gridnerf.data.rays import camera_rays, pixel_rays, ray_aabb_intersect
+from gridnerf.rays import camera_rays, pixel_rays, ray_aabb_intersect
 from gridnerf.errors import DataError
 
 REPO = Path(__file__).resolve().parents[1]

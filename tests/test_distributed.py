@@ -190,7 +190,7 @@ def test_occupancy_hook_max_reduces_and_rebuilds(two_ranks):
     for k in ("density", "threshold", "bitfield"):
         assert torch.equal(r0["reconciled"][k], r1["reconciled"][k]), k
     # threshold and bitfield are rebuilt from the reduced density as OccupancyGrid.update does
-    from gridnerf.occupancy import build_bitfield
+    from gridnerf.ops import build_bitfield
 
     d = r0["reconciled"]["density"]
     mean = d.clamp(min=0.0).sum() / (d >= 0).sum().clamp(min=1)

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from gridnerf import ops
-from gridnerf.encoding import sh_dim, sh_encode, sh_encode_torch
+from gridnerf.ops import sh_encode
+from gridnerf.twins import sh_dim, sh_encode_torch
 
 
 def directions(n, dtype, gen):

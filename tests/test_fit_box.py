@@ -7,7 +7,7 @@ from gridnerf.checkpoint import load_checkpoint, restore_trainer, save_checkpoin
 from gridnerf.config import Config
 from gridnerf.configfile import validate
 from gridnerf.data.procedural import make_procedural_scene
-from gridnerf.data.rays import camera_rays
+from gridnerf.rays import camera_rays
 from gridnerf.errors import ConfigError
 from gridnerf.field import VoxelField
 from gridnerf.metrics import psnr

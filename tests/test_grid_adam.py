@@ -7,7 +7,9 @@ import torch
 
 from gridnerf.config import Config
 from gridnerf.data.procedural import make_procedural_scene
-from gridnerf.grid_adam import MaskedGridAdam, masked_adam, masked_adam_torch
+from gridnerf.grid_adam import MaskedGridAdam
+from gridnerf.ops import masked_adam
+from gridnerf.twins import masked_adam_torch
 from gridnerf.train import Trainer
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

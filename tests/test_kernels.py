@@ -4,7 +4,8 @@ import math
 import pytest
 import torch
 
-from gridnerf import ops, reference
+from gridnerf import ops
+from gridnerf import twins
 
 
 def random_grid(res, feats, dtype, device, gen):
@@ -28,7 +29,7 @@ def test_trilinear_matches_twin(device, n, res, feats, dtype):
     coords = random_coords(n, res, dtype, device, gen)
     with ops.poisoned_outputs():
         out = ops.trilinear(grid, coords)
-    ref = reference.trilinear_torch(grid, coords)
+    ref = twins.trilinear_torch(grid, coords)
     tol = 1e-6 if dtype == torch.float32 else 1e-12
     assert torch.isfinite(out).all()
     torch.testing.assert_close(out, ref, atol=tol, rtol=tol)
@@ -89,7 +90,7 @@ def test_composite_matches_twin(device, n_rays, max_samples, dtype, with_backgro
     bg = torch.tensor([0.2, 0.5, 0.9], dtype=dtype, device=device) if with_background else None
     with ops.poisoned_outputs():
         out = ops.composite(sigma, rgb, t0, t1, ray_idx, n_rays, bg)
-    ref = reference.composite_torch(sigma, rgb, t0, t1, ray_idx, n_rays, bg)
+    ref = twins.composite_torch(sigma, rgb, t0, t1, ray_idx, n_rays, bg)
     tol = 2e-6 if dtype == torch.float32 else 1e-12
     for a, b in zip(out, ref):
         assert torch.isfinite(a).all()
@@ -122,7 +123,7 @@ def test_composite_ignores_trailing_padding(device, dtype):
         out = ops.composite(sigma_p, rgb_p, t0_p, t1_p, idx_p, n_rays)
     sigma.requires_grad_(True)
     rgb.requires_grad_(True)
-    ref = reference.composite_torch(sigma, rgb, t0, t1, ray_idx, n_rays)
+    ref = twins.composite_torch(sigma, rgb, t0, t1, ray_idx, n_rays)
     tol = 2e-6 if dtype == torch.float32 else 1e-12
     for a, b in zip(out, ref):
         torch.testing.assert_close(a, b, atol=tol, rtol=tol)
@@ -188,9 +189,9 @@ def test_launch_cache_repacks_only_changed_scalars():
     is not packed again, but a zero of the other sign (or another type) is."""
     import warp as wp
 
-    from gridnerf.ops import _same_scalar
+    from gridnerf.ops.launch import same_scalar
 
-    assert _same_scalar(3, 3) and not _same_scalar(3, 4) and not _same_scalar(1, 1.0)
-    assert _same_scalar(0.5, 0.5) and not _same_scalar(0.0, -0.0)
-    assert _same_scalar(wp.float32(0.25), wp.float32(0.25)) and not _same_scalar(wp.float32(0.0), wp.float32(-0.0))
-    assert not _same_scalar(wp.float32(0.25), wp.float64(0.25))
+    assert same_scalar(3, 3) and not same_scalar(3, 4) and not same_scalar(1, 1.0)
+    assert same_scalar(0.5, 0.5) and not same_scalar(0.0, -0.0)
+    assert same_scalar(wp.float32(0.25), wp.float32(0.25)) and not same_scalar(wp.float32(0.0), wp.float32(-0.0))
+    assert not same_scalar(wp.float32(0.25), wp.float64(0.25))

@@ -6,11 +6,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from gridnerf import ops, reference
+from gridnerf import ops
 from gridnerf.field import VoxelField
-from gridnerf.occupancy import OccupancyGrid, build_bitfield, level_table, march
-from gridnerf.reference import render_rays_dense, uniform_samples
+from gridnerf.occupancy import OccupancyGrid
+from gridnerf.ops import build_bitfield, level_table, march
+from gridnerf.reference import render_rays_dense
+from gridnerf.sampling import uniform_samples
 from gridnerf.render import render_rays
+from gridnerf import twins
 
 AABB = torch.tensor([[-1.0, -0.7, -1.2], [1.0, 0.8, 1.1]])
 
@@ -113,7 +116,7 @@ def test_march_matches_brute_force(device, n_rays, res, levels, dtype):
     step = 0.0173
     with ops.poisoned_outputs():
         ray_idx, t0, t1, demand = march(o, d, aabb, bits, table, step)
-    ref_idx, ref_t0, ref_t1, ref_demand = reference.march_torch(o, d, aabb, bits, table, step)
+    ref_idx, ref_t0, ref_t1, ref_demand = twins.march_torch(o, d, aabb, bits, table, step)
     assert ray_idx.dtype == torch.int32 and t0.dtype == dtype
     assert torch.isfinite(t0).all() and torch.isfinite(t1).all()
     assert (ray_idx[1:] >= ray_idx[:-1]).all()
@@ -139,7 +142,7 @@ def test_degenerate_rays_match_brute_force_on_sparse_grids(device, res, levels, 
     step = 0.0173
     with ops.poisoned_outputs():
         ray_idx, t0, t1, demand = march(o, d, aabb, bits, table, step)
-    ref_idx, ref_t0, ref_t1, ref_demand = reference.march_torch(o, d, aabb, bits, table, step)
+    ref_idx, ref_t0, ref_t1, ref_demand = twins.march_torch(o, d, aabb, bits, table, step)
     assert int(ref_demand) > 0 and len(set(ref_idx.tolist())) >= 3
     assert torch.isfinite(t0).all() and torch.isfinite(t1).all() and (ray_idx[1:] >= ray_idx[:-1]).all()
     if torch.equal(ray_idx, ref_idx):
@@ -245,7 +248,7 @@ def test_capacity_mode_truncates_and_pads_without_sync(device):
         finally:
             if device.type == "cuda":
                 torch.cuda.set_sync_debug_mode("default")
-        twin = reference.march_torch(o, d, aabb, bits, table, step, capacity=cap)
+        twin = twins.march_torch(o, d, aabb, bits, table, step, capacity=cap)
         assert ray_idx.shape[0] == cap and int(demand) == total
         kept = min(cap, total)
         for a, b, e in zip((ray_idx, t0, t1), twin[:3], exact[:3]):
@@ -375,7 +378,7 @@ def test_march_in_rounds_matches_twin_and_chains_to_the_whole_march(device, limi
     whole = march(o, d, aabb, bits, table, step)
     # the twin's samples equal the kernel's unless a midpoint ties on a cell face (see above): then only
     # the chain is checked
-    exact = torch.equal(whole[0], reference.march_torch(o, d, aabb, bits, table, step)[0])
+    exact = torch.equal(whole[0], twins.march_torch(o, d, aabb, bits, table, step)[0])
     assert exact or device.type == "cuda"  # (no fused multiply-add on the CPU: exact there)
     k_from = torch.full((300,), -1, dtype=torch.int32, device=device)
     live = torch.arange(300, device=device)
@@ -384,7 +387,7 @@ def test_march_in_rounds_matches_twin_and_chains_to_the_whole_march(device, limi
         with ops.poisoned_outputs():
             idx, t0, t1, demand, resume = march(o[live], d[live], aabb, bits, table, step, k_from=k_from,
                                                 limit=limit, with_resume=True)
-        twin = reference.march_torch(o[live], d[live], aabb, bits, table, step, k_from=k_from, limit=limit,
+        twin = twins.march_torch(o[live], d[live], aabb, bits, table, step, k_from=k_from, limit=limit,
                                      with_resume=True)
         for a, b in zip((idx, t0, t1, demand, resume), twin):
             assert torch.equal(a, b) or not exact

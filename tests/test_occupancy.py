@@ -7,16 +7,17 @@ import pytest
 import torch
 from torch.overrides import TorchFunctionMode
 
-from gridnerf import ops, reference
+from gridnerf import ops
 from gridnerf.config import Config
 from gridnerf.data.procedural import look_at, make_procedural_scene
-from gridnerf.data.rays import camera_rays
+from gridnerf.rays import camera_rays
 from gridnerf.metrics import psnr
-from gridnerf.occupancy import (UNSEEN, OccupancyGrid, SampleBudget, build_bitfield, coarsen_bits, decayed_max,
-                                level_table, march, pack_bits, scatter_max)
+from gridnerf.occupancy import OccupancyGrid, SampleBudget, UNSEEN
+from gridnerf.ops import build_bitfield, coarsen_bits, decayed_max, level_table, march, pack_bits, scatter_max
 from gridnerf.reference import render_rays_dense
 from gridnerf.render import render_rays
 from gridnerf.train import Trainer
+from gridnerf import twins
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 
@@ -34,7 +35,7 @@ def test_scatter_max_matches_twin(device, n, n_cells):
     idx = torch.randint(0, n_cells, (n,), generator=gen, dtype=torch.int32).to(device)  # with duplicates
     vals = (torch.rand(n, generator=gen) * 10).to(device)
     out = scatter_max(idx, vals, n_cells)
-    assert torch.equal(out, reference.scatter_max_torch(idx, vals, n_cells))
+    assert torch.equal(out, twins.scatter_max_torch(idx, vals, n_cells))
     assert (out == -1).any() or n >= n_cells
 
 
@@ -45,7 +46,7 @@ def test_decayed_max_matches_twin(device, n):
     fresh = torch.where(torch.rand(n, generator=gen) < 0.6, torch.rand(n, generator=gen) * 30, -1.0).to(device)
     with ops.poisoned_outputs():
         out = decayed_max(dens, fresh, 0.95)
-    ref = reference.decayed_max_torch(dens, fresh, 0.95)
+    ref = twins.decayed_max_torch(dens, fresh, 0.95)
     assert torch.isfinite(out).all()
     assert torch.equal(out, ref)
     assert torch.equal(out[dens < 0], dens[dens < 0])  # unseen cells stay unseen
@@ -59,21 +60,21 @@ def test_pack_bits_matches_twin(device, n):
     with ops.poisoned_outputs():
         bits = pack_bits(dens, thr)
     assert bits.shape == (math.ceil(n / 8),)
-    assert torch.equal(bits, reference.pack_bits_torch(dens, thr))
-    assert torch.equal(reference.unpack_bits_torch(bits, n), dens > thr)
+    assert torch.equal(bits, twins.pack_bits_torch(dens, thr))
+    assert torch.equal(twins.unpack_bits_torch(bits, n), dens > thr)
 
 
 @pytest.mark.parametrize("res", [(1, 1, 1), (2, 2, 2), (5, 7, 3), (16, 16, 16), (13, 9, 20)])
 def test_coarsen_bits_matches_twin_and_any_child(device, res):
     gen = torch.Generator().manual_seed(sum(res))
     occ = torch.rand(res, generator=gen) < 0.05  # sparse: many coarse cells stay empty
-    fine = reference.pack_bits_torch(occ.float().to(device), torch.tensor([0.5], device=device))
+    fine = twins.pack_bits_torch(occ.float().to(device), torch.tensor([0.5], device=device))
     with ops.poisoned_outputs():
         coarse = coarsen_bits(fine, res)
-    assert torch.equal(coarse, reference.coarsen_bits_torch(fine, res))
+    assert torch.equal(coarse, twins.coarsen_bits_torch(fine, res))
     c = tuple(-(-r // 2) for r in res)
     expect = torch.nn.functional.max_pool3d(occ.float()[None, None], 2, ceil_mode=True)[0, 0] > 0
-    assert torch.equal(reference.unpack_bits_torch(coarse, math.prod(c)).reshape(c).cpu(), expect)
+    assert torch.equal(twins.unpack_bits_torch(coarse, math.prod(c)).reshape(c).cpu(), expect)
 
 
 @pytest.mark.parametrize("levels", [1, 3, 5])
@@ -85,7 +86,7 @@ def test_build_bitfield_matches_twin(device, levels):
     with ops.poisoned_outputs():
         bits = build_bitfield(dens, thr, levels)
     assert bits.shape[0] == level_table(res, levels)[1]
-    assert torch.equal(bits, reference.build_bitfield_torch(dens, thr, levels))
+    assert torch.equal(bits, twins.build_bitfield_torch(dens, thr, levels))
 
 
 def sphere_density(x):
@@ -397,7 +398,7 @@ def test_rendering_in_rounds_keeps_the_one_pass_samples(round_samples):
     est.early_stop_eps = 1e-2
     cams = scene.test.cameras
     o, d = camera_rays(cams.c2w[0], cams.intrinsics[0], cams.width, cams.height)
-    from gridnerf.data.rays import unit_directions
+    from gridnerf.rays import unit_directions
 
     d = unit_directions(d)
     counts = {}

@@ -7,7 +7,7 @@ import torch
 
 import gridnerf.data  # noqa: F401  (import order: data before reference)
 from gridnerf.data.procedural import analytic_field, fibonacci_sphere, look_at
-from gridnerf.data.rays import camera_rays
+from gridnerf.rays import camera_rays
 from gridnerf.errors import GridNerfError
 from gridnerf.metrics import psnr
 from gridnerf.relight import (density_normals, directional_light, head_visibility, load_env_map,

@@ -13,7 +13,7 @@ from gridnerf.metrics import psnr
 from gridnerf.relight import Light, density_normals, direct_light, directional_light, march_visibility, relight_view
 from gridnerf.relight_train import (RelightTrainConfig, RelightTrainer, SdfRelightField, ShadingDistiller,
                                     signed_distance_from_solid, train_relightable, view_surfaces, visibility_hull)
-from gridnerf.twins_visibility import box_chord, constant_chord_closed_form, sphere_chord
+from gridnerf.twins import box_chord, constant_chord_closed_form, sphere_chord
 from gridnerf.visibility import MarchGrid, VisibilityHead
 
 AABB = torch.tensor([[-1.0] * 3, [1.0] * 3])

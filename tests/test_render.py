@@ -4,7 +4,7 @@ import torch
 
 from gridnerf import ops
 
-from gridnerf.data.rays import ray_aabb_intersect
+from gridnerf.rays import ray_aabb_intersect
 from gridnerf.field import VoxelField
 from gridnerf.reference import render_rays_dense
 from gridnerf.render import render_rays
@@ -100,7 +100,8 @@ def test_dense_reference_bounds_samples_per_chunk(device):
 def test_dense_paths_query_only_live_samples_and_render_the_same(device):
     """uniform_samples gives every ray the longest ray's slot count; both uniform renderers drop the dead
     slots before the field query, and the image equals compositing every slot (float64)."""
-    from gridnerf.reference import composite_torch, live_samples, uniform_samples
+    from gridnerf.sampling import live_samples, uniform_samples
+    from gridnerf.twins import composite_torch
 
     torch.manual_seed(3)
     aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], device=device, dtype=torch.float64)

@@ -131,7 +131,6 @@ def test_cuda_graph_learning_rate_follows_the_schedule(scene):
 def test_a_failed_capture_releases_the_registered_generators(monkeypatch):
     """After a failed capture the trainer's generator and the device's default one get a fresh copy of
     their state (torch leaves them in capture mode); plumbing only, on stand-ins (CPU generators cannot)."""
-    from types import SimpleNamespace
 
     from gridnerf.step_graph import release_generators
 
@@ -148,7 +147,7 @@ def test_a_failed_capture_releases_the_registered_generators(monkeypatch):
     own, default = Gen(), Gen()
     monkeypatch.setattr(torch.cuda, "current_device", lambda: 1)
     monkeypatch.setattr(torch.cuda, "default_generators", (Gen(), default))
-    release_generators(SimpleNamespace(device=torch.device("cuda"), generator=own))
+    release_generators(own, torch.device("cuda"))
     assert own.set == [("state of", own)] and default.set == [("state of", default)]
 
 

@@ -6,8 +6,9 @@ import torch
 
 import gridnerf.data  # noqa: F401  (import order: data before reference)
 from gridnerf import ops
-from gridnerf.ops_visibility import head_inputs, occupancy_from_density, visibility_march
-from gridnerf.twins_visibility import (box_chord, box_exit, constant_chord_closed_form, head_forward_torch,
+from gridnerf.density_grid import occupancy_from_density
+from gridnerf.ops import head_inputs, visibility_march
+from gridnerf.twins import (box_chord, box_exit, constant_chord_closed_form, head_forward_torch,
                                        head_inputs_torch, head_probe_torch, sphere_chord, visibility_march_torch)
 from gridnerf.visibility import (Distiller, MarchGrid, VisibilityHead, distill_loss, evaluate_head,
                                  points_in_occupied, sample_directions)
@@ -158,7 +159,7 @@ def test_head_shapes_and_bounds():
         w = sample_directions(n, "cpu")
         v, d = head(x, w)
         assert v.shape == (n,) and d.shape == (n,)
-        exit_ = gridnerf.data.rays.ray_aabb_intersect(x, w, aabb)[1]
+        exit_ = gridnerf.rays.ray_aabb_intersect(x, w, aabb)[1]
         assert (v > 0).all() and (v < 1).all() and (d >= 0).all() and (d <= exit_ + 1e-6).all()
 
 

@@ -213,7 +213,7 @@ def test_occupancy_levels_of_the_occupancy_grid():
 
 
 def test_unpack_bitfield_matches_the_twin():
-    from gridnerf.twins_occupancy import build_bitfield_torch
+    from gridnerf.twins import build_bitfield_torch
 
     d = torch.rand(6, 5, 7, generator=torch.Generator().manual_seed(1))
     bits = build_bitfield_torch(d, torch.tensor([0.7]), 3)

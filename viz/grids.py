@@ -262,8 +262,8 @@ def unpack_bitfield(bits, level_shapes) -> list[np.ndarray]:
 def occupancy_from_density(density: Volume, cells: int, step: float, threshold: float) -> OccupancyLevel:
     """A single-level occupancy derived from a density volume (for runs without an estimator): a cell is
     occupied when a marching step through the densest vertex around it is more opaque than
-    threshold (gridnerf.ops_visibility.occupancy_from_density, conservative)."""
-    from ..ops_visibility import occupancy_from_density as occ_fn
+    threshold (gridnerf.ops.occupancy_from_density, conservative)."""
+    from ..density_grid import occupancy_from_density as occ_fn
 
     d = torch.from_numpy(np.ascontiguousarray(density.as_points().values, dtype=np.float32))
     occ = occ_fn(d, cells, step, threshold).numpy().astype(bool)

@@ -14,7 +14,7 @@ import torch
 
 from ..errors import DataError
 from .blender import background_colour
-from .rays import camera_rays, ray_aabb_intersect
+from ..rays import camera_rays, ray_aabb_intersect
 from .types import Cameras, SceneData, Split
 
 SCENES = ("spheres", "sphere")

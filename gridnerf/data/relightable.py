@@ -29,7 +29,7 @@ from ..errors import DataError
 from ..types import Surface
 from .blender import background_colour
 from .procedural import _GOLDEN, AnalyticScene, _Primitive, fibonacci_sphere, look_at
-from .rays import camera_rays
+from ..rays import camera_rays
 from .types import Cameras
 
 RELIGHT_SCENES = ("tabletop", "pair")
@@ -134,7 +134,7 @@ def true_surface(scene_field: AlbedoScene, rays_o: torch.Tensor, rays_d: torch.T
 def true_visibility(scene_field: AlbedoScene, aabb: torch.Tensor, step: float, chunk: int = 1 << 11):
     """A visibility function (x, w, t_max) -> (V, D) marching the analytic density densely (no grid, no
     skipping, no early stop): the ground truth for shadows."""
-    from ..twins_visibility import march_density_fn
+    from ..twins import march_density_fn
 
     def fn(x, w, t_max=None):
         return march_density_fn(scene_field.density, x, w, aabb.to(x), step, t_max, chunk)

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from gridnerf import ops
 from gridnerf.kernels.composite import TAU_MAX
-from gridnerf.reference import composite_torch
+from gridnerf.twins import composite_torch
 
 DTYPES = [torch.float32, torch.float64]
 SIGMAS = [0.0, 1e-3, 1.0, 1e3, 1e5, 1e8]

@@ -6,7 +6,7 @@ the dense reference, forward and backward, and float64 finite differences.
 Rules under test:
 - ray_aabb_intersect gives near >= 0 and far >= near; a ray that misses has near == far (no sample), so
   "near > far" never reaches the renderer; a composite sample with t_end < t_start has tau < 0 -> 0.
-- Directions: render_rays / render_rays_dense normalise them (gridnerf.data.rays.unit_directions), so t,
+- Directions: render_rays / render_rays_dense normalise them (gridnerf.rays.unit_directions), so t,
   depth and step are in world units; a zero direction is a miss. Called directly, the march kernel accepts
   any d (t in units of |d|) while its twin truncates rays with |d| < 1 (see the xfail test).
 """
@@ -19,11 +19,14 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from gridnerf import ops, reference
-from gridnerf.data.rays import ray_aabb_intersect
+from gridnerf.rays import ray_aabb_intersect
 from gridnerf.field import VoxelField
-from gridnerf.occupancy import OccupancyGrid, build_bitfield, level_table, march
+from gridnerf.occupancy import OccupancyGrid
+from gridnerf.ops import build_bitfield, level_table, march
 from gridnerf.reference import render_rays_dense
 from gridnerf.render import render_rays
+from gridnerf import sampling
+from gridnerf import twins
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 
@@ -134,14 +137,14 @@ def full_grid(res, levels, device):
 @pytest.mark.parametrize("step", [1e-3, 0.05, 2.0])
 def test_march_degenerate_rays_full_grid(device, dtype, step, record):
     """Corner / edge / face / centre origins x axis and diagonal directions: with every cell occupied the
-    march returns exactly the dense samples (reference.uniform_samples' live ones), midpoints in [near, far)."""
+    march returns exactly the dense samples (sampling.uniform_samples' live ones), midpoints in [near, far)."""
     o, d = degenerate_rays(AABB)
     keep = ~in_max_face(o, d, AABB)  # 90 of the 378 rays: test_rays_in_a_max_face_match_the_reference
     o, d, aabb = o[keep].to(dtype).to(device), d[keep].to(dtype).to(device), AABB.to(dtype).to(device)
     bits, table = full_grid((4, 5, 3), 3, device)
     with ops.poisoned_outputs():
         idx, t0, t1, demand = march(o, d, aabb, bits, table, step)
-    ridx, rt0, rt1, rdemand = reference.march_torch(o, d, aabb, bits, table, step)
+    ridx, rt0, rt1, rdemand = twins.march_torch(o, d, aabb, bits, table, step)
     record.tensors(t0, t1)
     assert torch.isfinite(t0).all() and torch.isfinite(t1).all()
     assert torch.equal(idx, ridx) and torch.equal(t0, rt0) and torch.equal(t1, rt1)
@@ -159,7 +162,7 @@ def test_rays_in_a_max_face_match_the_reference(device, dtype):
     o, d, aabb = o[face].to(dtype).to(device), d[face].to(dtype).to(device), AABB.to(dtype).to(device)
     bits, table = full_grid((4, 5, 3), 3, device)
     a = march(o, d, aabb, bits, table, 0.05)
-    b = reference.march_torch(o, d, aabb, bits, table, 0.05)
+    b = twins.march_torch(o, d, aabb, bits, table, 0.05)
     assert a[0].shape == b[0].shape  # kernel 1800 samples, twin 0 (90 rays)
     field = make_field(device, dtype=dtype)
     fast, plain, ref = render_pair(field, o, d, aabb, 0.05, None)
@@ -193,7 +196,7 @@ def test_march_twin_matches_kernel_for_short_directions(device):
     d = torch.tensor([[0.5, 0.0, 0.0]], device=device)
     bits, table = full_grid((4, 4, 4), 2, device)
     a = march(o, d, AABB.to(device), bits, table, 0.05)
-    b = reference.march_torch(o, d, AABB.to(device), bits, table, 0.05)
+    b = twins.march_torch(o, d, AABB.to(device), bits, table, 0.05)
     assert a[0].shape == b[0].shape  # kernel 80 samples, twin 72
 
 
@@ -221,7 +224,7 @@ def test_fuzz_march(device, dtype, o, d, snap, scale, step, fraction, seed, reco
     table = torch.tensor(level_table(res, 3)[0], dtype=torch.int32, device=device)
     with ops.poisoned_outputs():
         idx, t0, t1, demand = march(o, d, aabb, bits, table, step)
-    ridx, rt0, rt1, _ = reference.march_torch(o, d, aabb, bits, table, step)
+    ridx, rt0, rt1, _ = twins.march_torch(o, d, aabb, bits, table, step)
     record.tensors(t0, t1)
     assert torch.isfinite(t0).all() and torch.isfinite(t1).all()
     if not torch.equal(t0, rt0):  # only a midpoint exactly on a cell face may go either way

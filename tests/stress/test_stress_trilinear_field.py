@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from gridnerf import ops
 from gridnerf.field import VoxelField
-from gridnerf.reference import trilinear_torch
+from gridnerf.twins import trilinear_torch
 
 RESOLUTIONS = [(1, 1, 1), (2, 2, 2), (1, 5, 3), (17, 12, 9)]
 COEF = (0.3, -1.7, 0.9, 2.1, 0.05)

@@ -12,13 +12,9 @@ import math
 
 import torch
 
-from . import ops
-from .data.rays import ray_aabb_intersect
-from .reference import sanitize_optical_depth, trilinear_torch
-
-__all__ = ["visibility_march_torch", "march_density_fn", "constant_chord_closed_form",
-           "sphere_chord", "box_chord", "head_inputs_torch", "head_forward_torch"]
-
+from ..rays import ray_aabb_intersect
+from ..sampling import sanitize_optical_depth
+from .trilinear import trilinear_torch
 
 def _segments(x, w, aabb, step, t_max):
     near, far = ray_aabb_intersect(x, w, aabb.to(x))
@@ -36,7 +32,7 @@ def _segments(x, w, aabb, step, t_max):
 def visibility_march_torch(density: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor, w: torch.Tensor,
                            step: float, occupancy: torch.Tensor | None = None, eps: float = 1e-4,
                            t_max: torch.Tensor | None = None):
-    """Twin of `gridnerf.ops_visibility.visibility_march`.
+    """Twin of `gridnerf.ops.visibility.visibility_march`.
 
     density: vertex grid [X, Y, Z] over aabb [2, 3]; x, w: [N, 3] (w unit); occupancy: None or cells
     [Ox, Oy, Oz] (bool / uint8, 0 = empty, samples there are skipped); eps: stop after the sample that
@@ -141,17 +137,17 @@ def head_probe_torch(head, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     k = torch.arange(1, head.probe_samples + 1, device=x.device, dtype=x.dtype)
     pts = x[:, None, :] + (head.probe_step * k)[None, :, None] * w[:, None, :]      # [N, K, 3]
     pts = torch.minimum(torch.maximum(pts, lo), hi).reshape(-1, 3)
-    sigma = ops.trilinear(head.probe_density, ((pts - lo) / head._probe_voxel).contiguous())
+    sigma = trilinear_torch(head.probe_density, ((pts - lo) / head.probe_voxel).contiguous())
     return torch.log1p(sigma.reshape(x.shape[0], -1).clamp(min=0.0) * head.probe_step)
 
 
 def head_inputs_torch(head, x: torch.Tensor, w: torch.Tensor):
-    """Twin of `gridnerf.ops_visibility.head_inputs` for a VisibilityHead: x, w [N, 3] in the head's dtype ->
-    (MLP input [N, n_in], t_exit [N]); differentiable in head.grid (through ops.trilinear)."""
+    """Twin of `gridnerf.ops.visibility.head_inputs` for a VisibilityHead: x, w [N, 3] in the head's dtype ->
+    (MLP input [N, n_in], t_exit [N]); differentiable in head.grid."""
     lo, hi = head.aabb[0], head.aabb[1]
     unit = (x - lo) / (hi - lo)  # 0..1 across the box
     scale = torch.tensor(head.grid.shape[:3], dtype=x.dtype, device=x.device) - 1  # voxels across the box
-    feats = ops.trilinear(head.grid, (unit * scale).contiguous())
+    feats = trilinear_torch(head.grid, (unit * scale).contiguous())
     inputs = [feats, fourier_encode(w, head.dir_freqs), fourier_encode(2.0 * unit - 1.0, head.pos_freqs)]
     if head.probe_samples:
         inputs.append(head_probe_torch(head, x, w))

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import torch
 
-from .kernels import visibility as visibility_kernels
-from .ops import _alloc, launch, trilinear_grid_grad
+from ..kernels import visibility as visibility_kernels
+from .launch import alloc_output, launch
+from .trilinear import trilinear_grid_grad
 
 
 def visibility_march(density: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor, w: torch.Tensor,
@@ -43,9 +44,9 @@ def visibility_march(density: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor,
             tm = torch.full((n,), float("inf"), dtype=dt, device=dev)
         else:
             tm = t_max.detach().to(device=dev, dtype=dt).contiguous()
-        vis = _alloc((n,), x)
-        depth = _alloc((n,), x)
-        samples = _alloc((n,), x, dtype=torch.int32)
+        vis = alloc_output((n,), x)
+        depth = alloc_output((n,), x)
+        samples = alloc_output((n,), x, dtype=torch.int32)
         if n > 0:
             launch(visibility_kernels.visibility_march, n,
                    [dens, occ, use, params, x.detach().contiguous(), w.detach().to(dt).contiguous(), tm],
@@ -68,9 +69,9 @@ class _HeadInputs(torch.autograd.Function):
         res, feats = grid.shape[:3], grid.shape[3]
         # stored column-major (a transposed view): the kernel's stores coalesce (one thread per row wrote
         # 232-byte strided rows: 2.2x slower on an H200), and the MLP's first Linear reads it without a copy
-        inputs = _alloc((head_input_width(feats, dir_freqs, pos_freqs, probe_samples), n), x).t()
-        coords = _alloc((n, 3), x)
-        t_exit = _alloc((n,), x)
+        inputs = alloc_output((head_input_width(feats, dir_freqs, pos_freqs, probe_samples), n), x).t()
+        coords = alloc_output((n, 3), x)
+        t_exit = alloc_output((n,), x)
         if n > 0:
             launch(visibility_kernels.head_inputs, n,
                    [grid.detach().contiguous().view(-1, feats), res[0], res[1], res[2], aabb, probe_density,
@@ -119,47 +120,3 @@ def head_inputs(grid: torch.Tensor, x: torch.Tensor, w: torch.Tensor, aabb: torc
         box = aabb.detach().to(device=dev, dtype=dt).contiguous()
     return _HeadInputs.apply(grid, x.detach().contiguous(), w.detach().to(dt).contiguous(), box, probe, step,
                              voxel, int(dir_freqs), int(pos_freqs), int(probe_samples))
-
-
-def vertex_points(aabb: torch.Tensor, res) -> torch.Tensor:
-    """The vertex lattice [X, Y, Z, 3] over aabb that the kernels use: vertex i of axis a sits at
-    lo + i / (res - 1) * (hi - lo)."""
-    axes = [torch.linspace(float(aabb[0, k]), float(aabb[1, k]), res[k], device=aabb.device) for k in range(3)]
-    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)
-
-
-@torch.no_grad()
-def density_grid(field, resolution=None, chunk: int = 1 << 18, aabb: torch.Tensor | None = None) -> torch.Tensor:
-    """Sample field.density on a vertex grid over aabb [2, 3] (default field.aabb): [X, Y, Z]
-    (stop-gradient, float32).
-
-    resolution: an int, a triple, or None for the field's own grid resolution. The lattice matches the
-    kernel's: vertex i of axis a sits at lo + i / (res - 1) * (hi - lo).
-    """
-    aabb = field.aabb if aabb is None else aabb
-    if resolution is None:
-        res = tuple(field.resolution)
-    elif isinstance(resolution, int):
-        res = (resolution,) * 3
-    else:
-        res = tuple(int(r) for r in resolution)
-    pts = vertex_points(aabb, res).reshape(-1, 3)
-    out = torch.cat([field.density(pts[s:s + chunk]).float() for s in range(0, pts.shape[0], chunk)])
-    return out.reshape(res)
-
-
-@torch.no_grad()
-def occupancy_from_density(density: torch.Tensor, cells, step: float, threshold: float = 1e-3) -> torch.Tensor:
-    """A conservative cell occupancy [Ox, Oy, Oz] (uint8) from a vertex density grid: a cell is occupied
-    when the max of the density over the vertices of the cells it overlaps, times step, exceeds threshold.
-    Trilinear interpolation never exceeds the vertex max, so skipping a cell marked empty loses at most
-    threshold of optical depth per sample there."""
-    if isinstance(cells, int):
-        cells = (cells,) * 3
-    d = density[None, None].float()
-    # Max over each cell's 8 vertices, then resample to the requested cell count (max pooling ratio).
-    vmax = torch.nn.functional.max_pool3d(d, kernel_size=2, stride=1)  # [1,1,X-1,Y-1,Z-1] per vertex cell
-    out = torch.nn.functional.adaptive_max_pool3d(vmax, tuple(cells))
-    # adaptive pooling windows may not cover partial overlaps: dilate by one cell to stay conservative.
-    out = torch.nn.functional.max_pool3d(out, kernel_size=3, stride=1, padding=1)
-    return (out[0, 0] * step > threshold).to(torch.uint8)

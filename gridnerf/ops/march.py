@@ -1,0 +1,52 @@
+"""The skipping march through the occupancy bitfield (kernels/march.py)."""
+from __future__ import annotations
+
+import torch
+
+from ..kernels import march as march_kernels
+from .launch import alloc_output, launch
+from .occupancy import warp_scalar
+
+
+def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | None = None,
+          k_from: torch.Tensor | None = None, limit: int = 0, with_resume: bool = False):
+    """Skipping march through the occupancy bitfield (one Warp thread per ray, count then write pass).
+
+    rays_o, rays_d: [R, 3] (float32 or float64); aabb: [2, 3] grid box; bitfield: [bytes] uint8 of every
+    level; levels: [L, 4] int32 device table (see `level_table`). Samples are [k*step, (k+1)*step] with the
+    midpoint in the box and in an occupied cell (kernels/march.py), sorted by ray.
+    Returns (ray_indices [S] int32, t_start [S], t_end [S], demand [] int64 = samples before truncation).
+    capacity None: S is the exact total (one host sync). capacity int: S = capacity and no host sync; samples
+    past it are dropped and unused slots get ray index R (a dummy ray) and t_start = t_end = 0.
+    Rounds (rendering): k_from [R] int32 starts ray r's march at sample k_from[r] (-1: at the box), and
+    limit > 0 takes at most that many samples a ray; with_resume adds resume [R] int32 to the result, the
+    k of each ray's first sample left out by the limit (-1: none left), the next round's k_from.
+    """
+    n, dev, dt = rays_o.shape[0], rays_o.device, rays_o.dtype
+    rays_o = rays_o.contiguous()
+    rays_d = rays_d.to(dt).contiguous()
+    aabb = aabb.to(dt).contiguous()
+    none = torch.empty(0, dtype=torch.int32, device=dev)  # the kernels' "no rounds": no fill in a training step
+    head = [rays_o, rays_d, aabb, bitfield.contiguous(), levels, levels.shape[0], warp_scalar(step, dt),
+            none if k_from is None else k_from.int().contiguous(), int(limit)]
+    counts = alloc_output((n,), rays_o, torch.int32)
+    resume = alloc_output((n,), rays_o, torch.int32) if with_resume else none
+    if n:
+        launch(march_kernels.march_count, n, head, [counts, resume], dev)
+    csum = torch.cumsum(counts, 0, dtype=torch.int64)
+    demand = csum[-1] if n else torch.zeros((), dtype=torch.int64, device=dev)
+    if capacity is None:
+        capacity = int(demand)
+        ray_indices = alloc_output((capacity,), rays_o, torch.int32)
+        t_start = alloc_output((capacity,), rays_o)
+        t_end = alloc_output((capacity,), rays_o)
+    else:
+        ray_indices = torch.full((capacity,), n, dtype=torch.int32, device=dev)
+        t_start = torch.zeros(capacity, dtype=dt, device=dev)
+        t_end = torch.zeros(capacity, dtype=dt, device=dev)
+    offsets = torch.clamp(csum - counts, max=capacity).to(torch.int32)
+    if n:
+        launch(march_kernels.march_write, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
+    if with_resume:
+        return ray_indices, t_start, t_end, demand, resume
+    return ray_indices, t_start, t_end, demand
