@@ -52,7 +52,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads)
-    from gridnerf.data.relightable import make_relightable_scene
+    from gridnerf.scenes.relightable import make_relightable_scene
     from gridnerf.relight_train import train_relightable
     from gridnerf.train import resolve_device
 

@@ -122,7 +122,7 @@ def _run_setup(args, dev):
 
 
 def _analytic_setup(args, dev):
-    from gridnerf.data.procedural import analytic_field, fibonacci_sphere, look_at
+    from gridnerf.scenes.analytic import analytic_field, fibonacci_sphere, look_at
     from gridnerf.rays import camera_rays
     from gridnerf.visibility import MarchGrid
 
@@ -161,8 +161,6 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.pairs < 1 or args.steps < 0 or args.batch < 1 or args.views < 0 or args.repeat < 1:
         ap.error("--pairs, --batch and --repeat must be >= 1; --steps and --views >= 0")
-
-    import gridnerf.data  # noqa: F401  (import order: data before reference)
     from gridnerf.metrics import psnr
     from gridnerf.relight import directional_light, head_visibility, march_visibility, relight_view
     from gridnerf.render import render_rays

@@ -18,7 +18,7 @@ import traceback
 import torch
 
 from gridnerf.config import Config
-from gridnerf.data.procedural import make_procedural_scene
+from gridnerf.scenes.procedural import make_procedural_scene
 from gridnerf.render import render_rays
 from gridnerf.step_graph import failure_chain, release_generators
 from gridnerf.train import Trainer

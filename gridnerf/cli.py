@@ -101,7 +101,7 @@ def _with_overrides(cfg, sets: list[str]):
 
 
 def _scene_extra(args) -> dict:
-    from .data.procedural import SCENES
+    from .scenes import SCENES
 
     if args.data and args.scene:
         raise ConfigError("give --data or --scene, not both")
@@ -156,12 +156,12 @@ def _scene_without_training_views(cfg):
     """For eval/render/export of a built-in scene: the same test (and val) views, but one training view
     instead of all of them (rendering a built-in scene's views is the slow part of loading it; its test
     cameras do not depend on how many training views there are). None for datasets on disk."""
-    from .data.procedural import SCENES
+    from .scenes import SCENES
 
     sc = cfg.scene
     if sc.source not in SCENES:
         return None
-    from .data import load_scene
+    from .scenes import load_scene
 
     return load_scene(sc.source, background=sc.background, resolution=sc.resolution, n_train=1,
                       n_test=sc.n_test, seed=cfg.train.seed)
@@ -355,7 +355,7 @@ def orbit_cameras(split, aabb, frames: int, elevation_deg: float | None = None):
     """Cameras on a circle around the box centre (+Z up): radius and elevation of the split's cameras."""
     import torch
 
-    from .data.procedural import look_at
+    from .scenes.analytic import look_at
     from .data.types import Cameras
 
     cams = split.cameras

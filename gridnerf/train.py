@@ -32,8 +32,8 @@ def resolve_device(name: str) -> torch.device:
 def scene_from_config(cfg: Config, device: torch.device) -> SceneData:
     sc = cfg.scene
     kwargs = dict(background=sc.background)
-    from .data import load_scene
-    from .data.procedural import SCENES
+    from .scenes import load_scene
+    from .scenes import SCENES
 
     if sc.source in SCENES:
         kwargs.update(resolution=sc.resolution, n_train=sc.n_train, n_test=sc.n_test, seed=cfg.train.seed)

@@ -1,4 +1,4 @@
-"""Plain helpers shared by the CLI tests (`from helpers import gridnerf`: pytest puts tests/ on sys.path)."""
+"""Plain helpers shared by the tests (`from helpers import gridnerf`: pytest puts tests/ on sys.path)."""
 from __future__ import annotations
 
 import hashlib
@@ -8,6 +8,8 @@ from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import numpy as np
+import torch
+from torch.overrides import TorchFunctionMode
 
 from gridnerf import cli
 
@@ -70,7 +72,7 @@ def write_png(path: Path, size=(8, 8), seed=0):
 
 def make_blender(root: Path, n_train=3, n_test=2) -> Path:
     """A tiny NeRF-Synthetic (Blender) dataset of random 8x8 images under root; frame paths like ./test/r_0."""
-    from gridnerf.data.procedural import fibonacci_sphere, look_at
+    from gridnerf.scenes.analytic import fibonacci_sphere, look_at
 
     for split, n in (("train", n_train), ("test", n_test)):
         c2w = look_at(fibonacci_sphere(n, 4.0, 0.3 if split == "test" else 0.0)).tolist()
@@ -89,3 +91,45 @@ def decode_mp4(path: Path):
     gen = imageio_ffmpeg.read_frames(str(path))
     meta = gen.__next__()
     return meta, [np.frombuffer(f, np.uint8).reshape(meta["size"][1], meta["size"][0], 3) for f in gen]
+
+
+class HostSyncGuard(TorchFunctionMode):
+    """Refuse the tensor operations that read device values on the host (a CPU stand-in for
+    torch.cuda.set_sync_debug_mode): item, tolist, bool/int/float/index, nonzero, numpy, boolean masks,
+    and tensors built from host data (torch.tensor & co.: on CUDA a pageable host-to-device copy, which
+    waits for the stream). With a list `found`, each refusal is appended to it ("host sync: ...") and the
+    operation runs instead of raising."""
+
+    REFUSED = {torch.Tensor.item, torch.Tensor.tolist, torch.Tensor.__bool__, torch.Tensor.__int__,
+               torch.Tensor.__float__, torch.Tensor.__index__, torch.Tensor.nonzero, torch.nonzero,
+               torch.Tensor.numpy, torch.masked_select, torch.Tensor.masked_select,
+               torch.tensor, torch.as_tensor, torch.Tensor.new_tensor}
+
+    def __init__(self, found: list | None = None):
+        super().__init__()
+        self.found = found
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        why = None
+        if func in self.REFUSED:
+            why = f"host sync: {func.__name__}"
+        elif func is torch.Tensor.__setitem__ and isinstance(args[2], (int, float, bool)):
+            why = "host sync: a Python number written into a tensor (a host-to-device copy)"
+        elif func is torch.Tensor.__getitem__:
+            index = args[1] if isinstance(args[1], tuple) else (args[1],)
+            if any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in index):
+                why = "host sync: boolean mask indexing"
+        if why is not None:
+            if self.found is None:
+                raise AssertionError(why)
+            self.found.append(why)
+        return func(*args, **(kwargs or {}))
+
+
+def cpu_synchronising_calls(fn, device) -> list[str]:
+    """gridnerf.bench.synchronising_calls for the CPU: run fn() under HostSyncGuard and return what it
+    refused, in order."""
+    found = []
+    with HostSyncGuard(found):
+        fn()
+    return found

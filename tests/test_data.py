@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from gridnerf.data import SCENES, analytic_field, load_blender, load_nerfstudio, load_scene, make_procedural_scene
+from gridnerf.data import load_blender, load_nerfstudio
+from gridnerf.scenes import SCENES, analytic_field, load_scene, make_procedural_scene
 from gridnerf.rays import camera_rays, pixel_rays, ray_aabb_intersect
 from gridnerf.errors import DataError
 

@@ -4,7 +4,6 @@ on 1 (and back through the CLI).
 
 One spawn of 2 workers does all the 2-rank work (module fixture); the 1-rank references run in this process.
 """
-import gridnerf.data  # noqa: F401  (imports gridnerf.reference in an order free of the data <-> reference cycle)
 import dataclasses
 import json
 
@@ -13,7 +12,8 @@ import torch
 
 from gridnerf.checkpoint import load_checkpoint, restore_trainer, save_checkpoint
 from gridnerf.config import Config
-from gridnerf.data.procedural import make_procedural_scene
+from gridnerf.occupancy_rule import density_threshold
+from gridnerf.scenes.procedural import make_procedural_scene
 from gridnerf.train import Trainer
 
 WORLD = 2
@@ -196,7 +196,7 @@ def test_occupancy_hook_max_reduces_and_rebuilds(two_ranks):
     mean = d.clamp(min=0.0).sum() / (d >= 0).sum().clamp(min=1)
     cfg = tiny_config(occupancy=True)
     est = Trainer(cfg, scene()).estimator
-    thr = torch.clamp(mean, max=est.tau / est.step).reshape(1)
+    thr = torch.clamp(mean, max=density_threshold(est.tau, est.step)).reshape(1)
     assert torch.equal(r0["reconciled"]["threshold"], thr)
     assert torch.equal(r0["reconciled"]["bitfield"], build_bitfield(d, thr, est.n_levels))
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from gridnerf.config import Config
-from gridnerf.data.procedural import make_procedural_scene
+from gridnerf.scenes.procedural import make_procedural_scene
 from gridnerf.grid_adam import MaskedGridAdam
 from gridnerf.ops import masked_adam
 from gridnerf.twins import masked_adam_torch

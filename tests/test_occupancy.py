@@ -5,11 +5,11 @@ import math
 
 import pytest
 import torch
-from torch.overrides import TorchFunctionMode
 
 from gridnerf import ops
 from gridnerf.config import Config
-from gridnerf.data.procedural import look_at, make_procedural_scene
+from gridnerf.scenes.analytic import look_at
+from gridnerf.scenes.procedural import make_procedural_scene
 from gridnerf.rays import camera_rays
 from gridnerf.metrics import psnr
 from gridnerf.occupancy import OccupancyGrid, SampleBudget, UNSEEN
@@ -17,6 +17,7 @@ from gridnerf.ops import build_bitfield, coarsen_bits, decayed_max, level_table,
 from gridnerf.reference import render_rays_dense
 from gridnerf.render import render_rays
 from gridnerf.train import Trainer
+from helpers import HostSyncGuard
 from gridnerf import twins
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
@@ -110,7 +111,7 @@ def test_update_warmup_then_the_sphere(device):
     assert occ[dist < 0.4 - half_diag].all()  # cells wholly inside
     assert not occ[dist > 0.4 + half_diag].any()  # cells wholly outside
     mean = float(grid.density.mean())
-    assert float(grid.threshold) == pytest.approx(min(mean, 0.01 / grid.step))
+    assert float(grid.threshold) == pytest.approx(min(mean, -math.log1p(-0.01) / grid.step))  # occupancy_rule
     assert int(grid.n_updates) == 2
 
 
@@ -282,29 +283,6 @@ def small_config(**occupancy):
 @pytest.fixture(scope="module")
 def tiny_scene():
     return make_procedural_scene("spheres", resolution=16, n_train=6, n_test=1)
-
-
-class HostSyncGuard(TorchFunctionMode):
-    """Refuse the tensor operations that read device values on the host (a CPU stand-in for
-    torch.cuda.set_sync_debug_mode): item, tolist, bool/int/float/index, nonzero, numpy, boolean masks,
-    and tensors built from host data (torch.tensor & co.: on CUDA a pageable host-to-device copy, which
-    waits for the stream)."""
-
-    REFUSED = {torch.Tensor.item, torch.Tensor.tolist, torch.Tensor.__bool__, torch.Tensor.__int__,
-               torch.Tensor.__float__, torch.Tensor.__index__, torch.Tensor.nonzero, torch.nonzero,
-               torch.Tensor.numpy, torch.masked_select, torch.Tensor.masked_select,
-               torch.tensor, torch.as_tensor, torch.Tensor.new_tensor}
-
-    def __torch_function__(self, func, types, args=(), kwargs=None):
-        if func in self.REFUSED:
-            raise AssertionError(f"host sync: {func.__name__}")
-        if func is torch.Tensor.__setitem__ and isinstance(args[2], (int, float, bool)):
-            raise AssertionError("host sync: a Python number written into a tensor (a host-to-device copy)")
-        if func is torch.Tensor.__getitem__:
-            index = args[1] if isinstance(args[1], tuple) else (args[1],)
-            if any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in index):
-                raise AssertionError("host sync: boolean mask indexing")
-        return func(*args, **(kwargs or {}))
 
 
 def test_trainer_step_with_occupancy_has_no_host_sync(tiny_scene):

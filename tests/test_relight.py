@@ -4,9 +4,7 @@ import math
 import numpy as np
 import pytest
 import torch
-
-import gridnerf.data  # noqa: F401  (import order: data before reference)
-from gridnerf.data.procedural import analytic_field, fibonacci_sphere, look_at
+from gridnerf.scenes.analytic import analytic_field, fibonacci_sphere, look_at
 from gridnerf.rays import camera_rays
 from gridnerf.errors import GridNerfError
 from gridnerf.metrics import psnr

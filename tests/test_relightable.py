@@ -3,12 +3,10 @@ import math
 
 import pytest
 import torch
-
-import gridnerf.data  # noqa: F401  (import order: data before reference)
-from gridnerf.data.procedural import _Primitive
-from gridnerf.data.relightable import (AlbedoScene, GroundTruthSurface, make_relightable_scene, relightable_field,
+from gridnerf.scenes.analytic import Primitive
+from gridnerf.scenes.relightable import (AlbedoScene, GroundTruthSurface, make_relightable_scene, relightable_field,
                                        shade_true, true_surface, true_visibility)
-from gridnerf.data.procedural import fibonacci_sphere, look_at
+from gridnerf.scenes.analytic import fibonacci_sphere, look_at
 from gridnerf.metrics import psnr
 from gridnerf.relight import Light, density_normals, direct_light, directional_light, march_visibility, relight_view
 from gridnerf.relight_train import (RelightTrainConfig, RelightTrainer, SdfRelightField, ShadingDistiller,
@@ -59,9 +57,9 @@ def test_true_visibility_matches_closed_form(kind):
     10 edge widths."""
     peak, grow = 3.0, 0.01
     if kind == "sphere":
-        prim = _Primitive("sphere", (0.1, -0.05, 0.0), (0.4,), (0.5, 0.5, 0.5))
+        prim = Primitive("sphere", (0.1, -0.05, 0.0), (0.4,), (0.5, 0.5, 0.5))
     else:
-        prim = _Primitive("box", (0.0, 0.0, -0.2), (0.7, 0.7, 0.15), (0.5, 0.5, 0.5))
+        prim = Primitive("box", (0.0, 0.0, -0.2), (0.7, 0.7, 0.15), (0.5, 0.5, 0.5))
     f = AlbedoScene([prim], peak=peak, edge=1e-3)
     gen = torch.Generator().manual_seed(0)
     x = torch.rand(256, 3, generator=gen, dtype=torch.float64) * 1.6 - 0.8
@@ -151,7 +149,7 @@ def test_sdf_field_density_is_solid_and_its_normals_radial():
 
 def test_visibility_hull_of_a_sphere_gives_its_signed_distance():
     """Carving a solid sphere seen by cameras all around: the hull is the sphere (up to a voxel)."""
-    sphere = AlbedoScene([_Primitive("sphere", (0.1, 0.0, -0.05), (0.45,), (0.5, 0.5, 0.5))], peak=60.0, edge=0.02)
+    sphere = AlbedoScene([Primitive("sphere", (0.1, 0.0, -0.05), (0.45,), (0.5, 0.5, 0.5))], peak=60.0, edge=0.02)
     grid = MarchGrid.from_density_fn(sphere.density, AABB, 48)
     c2w = look_at(fibonacci_sphere(12, 3.2)).float()
     intr = torch.tensor([40.0, 40.0, 16.0, 16.0]).expand(12, 4)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from gridnerf.config import Config
-from gridnerf.data.procedural import make_procedural_scene
+from gridnerf.scenes.procedural import make_procedural_scene
 from gridnerf.occupancy import SampleBudget
 from gridnerf.train import Trainer
 

@@ -2,7 +2,7 @@
 import torch
 
 from gridnerf.config import Config
-from gridnerf.data.procedural import make_procedural_scene
+from gridnerf.scenes.procedural import make_procedural_scene
 from gridnerf.field import grid_tv
 from gridnerf.train import Trainer
 

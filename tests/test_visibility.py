@@ -3,8 +3,7 @@ import math
 
 import pytest
 import torch
-
-import gridnerf.data  # noqa: F401  (import order: data before reference)
+from gridnerf.rays import ray_aabb_intersect
 from gridnerf import ops
 from gridnerf.density_grid import occupancy_from_density
 from gridnerf.ops import head_inputs, visibility_march
@@ -144,7 +143,7 @@ def test_early_stop_close_to_full(device):
 # ----------------------------------------------------------------------------------------- the head
 
 def _sphere_scene_grid(res=48):
-    from gridnerf.data.procedural import analytic_field
+    from gridnerf.scenes.analytic import analytic_field
 
     f = analytic_field("sphere")
     aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
@@ -159,7 +158,7 @@ def test_head_shapes_and_bounds():
         w = sample_directions(n, "cpu")
         v, d = head(x, w)
         assert v.shape == (n,) and d.shape == (n,)
-        exit_ = gridnerf.rays.ray_aabb_intersect(x, w, aabb)[1]
+        exit_ = ray_aabb_intersect(x, w, aabb)[1]
         assert (v > 0).all() and (v < 1).all() and (d >= 0).all() and (d <= exit_ + 1e-6).all()
 
 

@@ -1,5 +1,5 @@
-"""Scene loading: NeRF-Synthetic (Blender), instant-ngp / nerfstudio captures and built-in analytic
-scenes, all returned as SceneData. Imports torch, numpy and imageio only (no Warp)."""
+"""Dataset loading: NeRF-Synthetic (Blender) and instant-ngp / nerfstudio captures, returned as SceneData.
+Imports torch, numpy and imageio only (no Warp, no renderer); built-in scenes are gridnerf.scenes'."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,22 +7,19 @@ from pathlib import Path
 from ..errors import DataError
 from .blender import load_blender
 from .nerfstudio import load_nerfstudio
-from .procedural import SCENES, AnalyticScene, analytic_field, make_procedural_scene
 from .types import Cameras, SceneData, Split
 
-__all__ = ["load_scene", "load_blender", "load_nerfstudio", "make_procedural_scene", "analytic_field",
-           "AnalyticScene", "SCENES", "Cameras", "SceneData", "Split"]
+__all__ = ["load_dataset", "load_blender", "load_nerfstudio", "Cameras", "SceneData", "Split"]
 
 
-def load_scene(source: str, **kwargs) -> SceneData:
-    """A built-in scene name (see SCENES) or a dataset path, its format detected from the files:
-    transforms_train.json -> Blender, transforms.json (folder or the file itself) -> instant-ngp /
-    nerfstudio. kwargs go to the matching loader."""
-    if str(source) in SCENES:
-        return make_procedural_scene(str(source), **kwargs)
+def load_dataset(source, scenes=(), **kwargs) -> SceneData:
+    """A dataset path, its format detected from the files: transforms_train.json -> Blender,
+    transforms.json (folder or the file itself) -> instant-ngp / nerfstudio. kwargs go to the loader;
+    `scenes` (the built-in names) only words the not-found message."""
     path = Path(source)
     if not path.exists():
-        raise DataError(f"{path}: dataset folder not found (and not a built-in scene: {', '.join(SCENES)})")
+        builtin = f" (and not a built-in scene: {', '.join(scenes)})" if scenes else ""
+        raise DataError(f"{path}: dataset folder not found{builtin}")
     if path.is_file():
         if path.name in ("transforms_train.json", "transforms_val.json", "transforms_test.json"):
             return load_blender(path.parent, **kwargs)

@@ -8,9 +8,8 @@ Rules under test:
   "near > far" never reaches the renderer; a composite sample with t_end < t_start has tau < 0 -> 0.
 - Directions: render_rays / render_rays_dense normalise them (gridnerf.rays.unit_directions), so t,
   depth and step are in world units; a zero direction is a miss. Called directly, the march kernel accepts
-  any d (t in units of |d|) while its twin truncates rays with |d| < 1 (see the xfail test).
+  any d (t in units of |d|), and so does its twin.
 """
-import gridnerf.data  # noqa: F401  (import order free of the data <-> reference cycle)
 import math
 
 import pytest
@@ -156,17 +155,29 @@ def test_march_degenerate_rays_full_grid(device, dtype, step, record):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_rays_in_a_max_face_match_the_reference(device, dtype):
+def test_rays_in_a_max_face_match_the_reference(device, dtype, record):
+    """The 90 rays lying in a max face of a fully occupied grid: the march gives exactly the twin's samples,
+    each ray as many as its chord over the step (40 along a whole face, 20 from a face's centre line, 0
+    leaving at once), and both accelerated renders equal the dense reference."""
     o, d = degenerate_rays(AABB)
     face = in_max_face(o, d, AABB)
+    near, far = ray_aabb_intersect(o[face], d[face], AABB.double())
+    chord = torch.round((far - near) / 0.05).long()
     o, d, aabb = o[face].to(dtype).to(device), d[face].to(dtype).to(device), AABB.to(dtype).to(device)
     bits, table = full_grid((4, 5, 3), 3, device)
-    a = march(o, d, aabb, bits, table, 0.05)
+    with ops.poisoned_outputs():
+        a = march(o, d, aabb, bits, table, 0.05)
     b = twins.march_torch(o, d, aabb, bits, table, 0.05)
-    assert a[0].shape == b[0].shape  # kernel 1800 samples, twin 0 (90 rays)
+    for x, y in zip(a, b):
+        assert torch.equal(x, y)
+    assert torch.equal(torch.bincount(a[0].long(), minlength=o.shape[0]).cpu(), chord)
+    assert int(chord.sum()) == 1800 and int(a[3]) == 1800
     field = make_field(device, dtype=dtype)
     fast, plain, ref = render_pair(field, o, d, aabb, 0.05, None)
-    torch.testing.assert_close(fast.opacity, ref.opacity)
+    assert torch.equal(ref.samples_per_ray.long().cpu(), chord)
+    compare(fast, ref, record, 1e-5)
+    compare(plain, ref, record, 1e-5)
+    record.example(o.shape[0])
 
 
 @pytest.mark.parametrize("scale", [2.0, 0.5, 1024.0])
@@ -192,12 +203,20 @@ def test_march_non_unit_directions_scale_t(device, scale, record):
 
 
 def test_march_twin_matches_kernel_for_short_directions(device):
+    """|d| = 0.5 along x from x = -2: t is in units of |d|, so the box spans t in [2, 6) and a full grid
+    gives the 80 samples [k, k + 1) * 0.05 for k = 40 .. 119, in the kernel and in its twin alike."""
     o = torch.tensor([[-2.0, 0.1, 0.2]], device=device)
     d = torch.tensor([[0.5, 0.0, 0.0]], device=device)
     bits, table = full_grid((4, 4, 4), 2, device)
-    a = march(o, d, AABB.to(device), bits, table, 0.05)
+    with ops.poisoned_outputs():
+        a = march(o, d, AABB.to(device), bits, table, 0.05)
     b = twins.march_torch(o, d, AABB.to(device), bits, table, 0.05)
-    assert a[0].shape == b[0].shape  # kernel 80 samples, twin 72
+    for x, y in zip(a, b):
+        assert torch.equal(x, y)
+    k = torch.arange(40, 120, dtype=torch.float64)
+    assert torch.equal(a[0].cpu(), torch.zeros(80, dtype=torch.int32)) and int(a[3]) == 80
+    torch.testing.assert_close(a[1].cpu().double(), k * 0.05, rtol=0, atol=1e-6)
+    torch.testing.assert_close(a[2].cpu().double(), (k + 1) * 0.05, rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -387,20 +406,32 @@ def test_render_non_unit_directions_are_normalised(device, record):
     record.example(64 * 8 + 4)
 
 
-def test_render_non_unit_directions_normalised_or_rejected(device):
+def test_render_non_unit_directions_have_the_unit_gradients(device, record):
+    """The normalisation holds backward too: the field's gradients from render(o, s d) are those from
+    render(o, d), for the accelerated render and the dense reference (a non-unit d is never rejected)."""
     field = make_field(device)
     gen = torch.Generator().manual_seed(14)
     o, d = outside_rays(AABB, gen, 32)
     o, d = o.float().to(device), d.float().to(device)
     aabb = AABB.to(device)
-    with torch.no_grad():
-        try:
-            a = render_rays(field, o, 2 * d, aabb, 0.01, None)
-        except ValueError:
-            return  # rejected: fine
-        b = render_rays(field, o, d, aabb, 0.01, None)
-    torch.testing.assert_close(a.opacity, b.opacity, rtol=0, atol=1e-3)
-    torch.testing.assert_close(a.depth, b.depth, rtol=0, atol=1e-2)
+    w = torch.rand(32, 3, generator=gen).to(device)  # uneven weights: the gradient depends on each ray
+
+    def grads(render, dirs):
+        field.zero_grad()
+        out = render(field, o, dirs, aabb, 0.01, None)
+        ((out.rgb * w).sum() + out.opacity.sum() + 0.1 * out.depth.sum()).backward()
+        return [p.grad.clone() for p in field.parameters()]
+
+    errs = []
+    for render in (render_rays, render_rays_dense):
+        unit = grads(render, d)
+        assert unit[0].abs().max() > 0
+        for scale in (1e-3, 2.0, 1e3):
+            for g, u in zip(grads(render, scale * d), unit):
+                torch.testing.assert_close(g, u, rtol=1e-4, atol=1e-5 * float(u.abs().max()))
+                errs.append(float((g - u).abs().max()))
+    record.error(max(errs))
+    record.example(32 * 6)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

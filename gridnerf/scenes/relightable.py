@@ -1,7 +1,7 @@
 """Relightable procedural scenes: analytic density with a per-point albedo, known lights, and ground-truth
 images under those lights with true cast shadows.
 
-The image model is the one of gridnerf/relight.py:
+The image model is the one of gridnerf/relight/:
 
     C = A * (ambient + sum_l E_l max(0, n . l) V(x + bias n, l)) + (1 - alpha) * bg
 
@@ -27,10 +27,12 @@ import torch
 
 from ..errors import DataError
 from ..types import Surface
-from .blender import background_colour
-from .procedural import _GOLDEN, AnalyticScene, _Primitive, fibonacci_sphere, look_at
+from ..data.blender import background_colour
+from ..data.types import Cameras
 from ..rays import camera_rays
-from .types import Cameras
+from ..reference import render_rays_dense
+from ..twins import march_density_fn
+from .analytic import GOLDEN, AnalyticScene, Primitive, fibonacci_sphere, look_at
 
 RELIGHT_SCENES = ("tabletop", "pair")
 
@@ -43,7 +45,7 @@ class AlbedoScene(AnalyticScene):
     checker: relative albedo swing of the slab's chequer (0 = plain); checker_size: side of a square.
     """
 
-    def __init__(self, primitives: list[_Primitive], peak: float, edge: float, checker: float = 0.0,
+    def __init__(self, primitives: list[Primitive], peak: float, edge: float, checker: float = 0.0,
                  checker_size: float = 0.3):
         super().__init__(primitives, peak, edge, view_strength=0.0)
         self.checker = checker
@@ -69,16 +71,16 @@ def relightable_field(name: str = "tabletop") -> AlbedoScene:
     if name == "tabletop":
         top = -0.34  # the slab's upper face
         return AlbedoScene([
-            _Primitive("box", (0.0, 0.0, top - 0.06), (0.9, 0.9, 0.06), (0.8, 0.78, 0.72)),
-            _Primitive("sphere", (0.28, 0.22, top + 0.3), (0.3,), (0.85, 0.25, 0.2)),
-            _Primitive("sphere", (-0.42, 0.32, top + 0.2), (0.2,), (0.2, 0.7, 0.3)),
-            _Primitive("box", (-0.2, -0.38, top + 0.24), (0.16, 0.16, 0.24), (0.25, 0.4, 0.85)),
-            _Primitive("torus", (0.45, -0.4, top + 0.085), (0.2, 0.085), (0.9, 0.8, 0.25), tilt=0.5 * math.pi),
+            Primitive("box", (0.0, 0.0, top - 0.06), (0.9, 0.9, 0.06), (0.8, 0.78, 0.72)),
+            Primitive("sphere", (0.28, 0.22, top + 0.3), (0.3,), (0.85, 0.25, 0.2)),
+            Primitive("sphere", (-0.42, 0.32, top + 0.2), (0.2,), (0.2, 0.7, 0.3)),
+            Primitive("box", (-0.2, -0.38, top + 0.24), (0.16, 0.16, 0.24), (0.25, 0.4, 0.85)),
+            Primitive("torus", (0.45, -0.4, top + 0.085), (0.2, 0.085), (0.9, 0.8, 0.25), tilt=0.5 * math.pi),
         ], peak=60.0, edge=0.02, checker=0.3)
     if name == "pair":
         return AlbedoScene([
-            _Primitive("box", (0.0, 0.0, -0.4), (0.8, 0.8, 0.08), (0.8, 0.8, 0.8)),
-            _Primitive("sphere", (0.0, 0.0, 0.0), (0.32,), (0.85, 0.35, 0.2)),
+            Primitive("box", (0.0, 0.0, -0.4), (0.8, 0.8, 0.08), (0.8, 0.8, 0.8)),
+            Primitive("sphere", (0.0, 0.0, 0.0), (0.32,), (0.85, 0.35, 0.2)),
         ], peak=60.0, edge=0.02)
     raise DataError(f"unknown relightable scene {name!r}; choose one of {', '.join(RELIGHT_SCENES)}")
 
@@ -122,7 +124,6 @@ GroundTruthSurface = Surface  # per camera ray of the analytic scene (gridnerf.t
 def true_surface(scene_field: AlbedoScene, rays_o: torch.Tensor, rays_d: torch.Tensor, render_box: torch.Tensor,
                  step: float, chunk: int = 4096) -> GroundTruthSurface:
     """Dense reference render of the analytic field (no background) and the expected surface per ray."""
-    from ..reference import render_rays_dense  # the oracle sits above data/: import late
 
     out = render_rays_dense(scene_field, rays_o, rays_d, render_box.to(rays_o), step, None, chunk=chunk)
     alpha = out.opacity
@@ -134,7 +135,6 @@ def true_surface(scene_field: AlbedoScene, rays_o: torch.Tensor, rays_d: torch.T
 def true_visibility(scene_field: AlbedoScene, aabb: torch.Tensor, step: float, chunk: int = 1 << 11):
     """A visibility function (x, w, t_max) -> (V, D) marching the analytic density densely (no grid, no
     skipping, no early stop): the ground truth for shadows."""
-    from ..twins import march_density_fn
 
     def fn(x, w, t_max=None):
         return march_density_fn(scene_field.density, x, w, aabb.to(x), step, t_max, chunk)
@@ -228,7 +228,7 @@ def make_relightable_scene(name: str = "tabletop", resolution: int = 64, n_train
     visibility = true_visibility(scene_field, aabb, step)
 
     cams = {"train": _cameras(fibonacci_sphere(n_train, radius, phase, z_min), resolution, focal, device),
-            "test": _cameras(fibonacci_sphere(n_test, radius, phase + 0.5 * _GOLDEN, z_min), resolution, focal,
+            "test": _cameras(fibonacci_sphere(n_test, radius, phase + 0.5 * GOLDEN, z_min), resolution, focal,
                              device)}
     scene = RelightableScene(name, scene_field, aabb, bg, cams["train"], cams["test"], lights_a, lights_b,
                              ambient=ambient, bias=bias, step=step)

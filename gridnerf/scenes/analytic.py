@@ -1,4 +1,4 @@
-"""Built-in analytic scenes: closed-form density and colour fields, and views rendered from them.
+"""Built-in analytic fields: closed-form density and colour (`query(x, d)`, like a trained field).
 
 The fields are the ground truth for tests (visibility, occupancy, convergence): they work in any float
 dtype on any device and are differentiable in x. Every object lies well inside the scene box [-1, 1]^3.
@@ -13,19 +13,16 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import DataError
-from .blender import background_colour
-from ..rays import camera_rays, ray_aabb_intersect
-from .types import Cameras, SceneData, Split
 
 SCENES = ("spheres", "sphere")
 
 _EPS2 = 1e-12  # keeps sqrt differentiable at exactly 0
 _LIGHT = (0.48, 0.6, 0.64)  # unit vector: view-dependent shading direction
-_GOLDEN = math.pi * (3.0 - math.sqrt(5.0))  # golden angle (radians)
+GOLDEN = math.pi * (3.0 - math.sqrt(5.0))  # golden angle (radians)
 
 
 @dataclass(frozen=True)
-class _Primitive:
+class Primitive:
     kind: str  # "sphere" | "box" | "torus"
     centre: tuple[float, float, float]
     size: tuple[float, ...]  # sphere (r,), box half-extents (hx, hy, hz), torus (R, r) in its local xz plane
@@ -33,7 +30,7 @@ class _Primitive:
     tilt: float = 0.0  # torus: rotation about the x axis (radians)
 
 
-def _sdf(p: _Primitive, x: tuple[torch.Tensor, ...]) -> torch.Tensor:
+def _sdf(p: Primitive, x: tuple[torch.Tensor, ...]) -> torch.Tensor:
     """Signed distance [N] to one primitive (negative inside); x: the coordinates as three [N] tensors."""
     q = [xi - ci for xi, ci in zip(x, p.centre)]
     if p.kind == "sphere":
@@ -56,7 +53,7 @@ class AnalyticScene:
     view_strength: rgb is scaled by a factor in [1 - view_strength, 1] depending on d.
     """
 
-    def __init__(self, primitives: list[_Primitive], peak: float, edge: float, view_strength: float = 0.1):
+    def __init__(self, primitives: list[Primitive], peak: float, edge: float, view_strength: float = 0.1):
         self.primitives = primitives
         self.peak = peak
         self.edge = edge
@@ -92,16 +89,16 @@ class AnalyticScene:
 def analytic_field(name: str = "spheres") -> AnalyticScene:
     """The true field of a built-in scene (see SCENES)."""
     if name == "sphere":
-        return AnalyticScene([_Primitive("sphere", (0.0, 0.0, 0.0), (0.5,), (0.9, 0.45, 0.2))],
+        return AnalyticScene([Primitive("sphere", (0.0, 0.0, 0.0), (0.5,), (0.9, 0.45, 0.2))],
                              peak=50.0, edge=0.02, view_strength=0.0)
     if name == "spheres":
         return AnalyticScene([
-            _Primitive("sphere", (0.35, 0.3, 0.1), (0.3,), (0.9, 0.2, 0.15)),
-            _Primitive("sphere", (-0.4, 0.25, -0.15), (0.25,), (0.15, 0.75, 0.25)),
-            _Primitive("sphere", (0.0, -0.4, 0.25), (0.28,), (0.2, 0.3, 0.9)),
-            _Primitive("sphere", (-0.15, 0.05, 0.55), (0.15,), (0.95, 0.85, 0.2)),
-            _Primitive("box", (0.1, 0.0, -0.5), (0.45, 0.45, 0.08), (0.7, 0.7, 0.72)),
-            _Primitive("torus", (0.0, 0.0, 0.0), (0.7, 0.05), (0.85, 0.4, 0.85), tilt=0.5),
+            Primitive("sphere", (0.35, 0.3, 0.1), (0.3,), (0.9, 0.2, 0.15)),
+            Primitive("sphere", (-0.4, 0.25, -0.15), (0.25,), (0.15, 0.75, 0.25)),
+            Primitive("sphere", (0.0, -0.4, 0.25), (0.28,), (0.2, 0.3, 0.9)),
+            Primitive("sphere", (-0.15, 0.05, 0.55), (0.15,), (0.95, 0.85, 0.2)),
+            Primitive("box", (0.1, 0.0, -0.5), (0.45, 0.45, 0.08), (0.7, 0.7, 0.72)),
+            Primitive("torus", (0.0, 0.0, 0.0), (0.7, 0.05), (0.85, 0.4, 0.85), tilt=0.5),
         ], peak=60.0, edge=0.02)
     raise DataError(f"unknown built-in scene {name!r}; choose one of {', '.join(SCENES)}")
 
@@ -124,45 +121,6 @@ def fibonacci_sphere(n: int, radius: float, phase: float = 0.0, z_min: float = -
     z_min > -1 restricts them to the cap z / radius in [z_min, 1] (equal-area steps in z)."""
     i = torch.arange(n, dtype=torch.float64)
     z = 1.0 - (1.0 - z_min) * (i + 0.5) / n
-    phi = i * _GOLDEN + phase
+    phi = i * GOLDEN + phase
     r = torch.sqrt(1.0 - z * z)
     return radius * torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], -1)
-
-
-def make_procedural_scene(name: str = "spheres", resolution: int = 64, n_train: int = 48, n_test: int = 8,
-                          background: str = "white", seed: int = 0, device="cpu",
-                          radius: float = 3.2, fov_deg: float = 45.0) -> SceneData:
-    """Render a built-in scene: train views on a golden spiral over the whole sphere, test views on a
-    second spiral offset in azimuth; images [N, resolution, resolution, 3] float32 over the background."""
-    field = analytic_field(name)
-    gen = torch.Generator().manual_seed(seed)
-    phase = float(torch.rand((), generator=gen, dtype=torch.float64)) * 2.0 * math.pi
-    bg = background_colour(background)
-    focal = 0.5 * resolution / math.tan(0.5 * math.radians(fov_deg))
-    # March only the box around the objects: outside it the density is < peak * exp(-10).
-    margin = 10.0 * field.edge
-    lo, hi = field.bounds()
-    render_box = torch.stack([lo - margin, hi + margin]).to(device)
-    step = 2.0 * math.sqrt(3.0) / 256.0  # scene box diagonal / 256
-
-    def split(n: int, phase_n: float, prefix: str) -> Split:
-        c2w = look_at(fibonacci_sphere(n, radius, phase_n)).float().to(device)
-        intr = torch.tensor([focal, focal, 0.5 * resolution, 0.5 * resolution], device=device).repeat(n, 1)
-        o, d = (torch.cat(t) for t in zip(*(camera_rays(c2w[k], intr[k], resolution, resolution)
-                                               for k in range(n))))
-        near, far = ray_aabb_intersect(o, d, render_box)
-        hit = far > near  # rays missing the objects' box see the background only
-        rgb = bg.to(device).repeat(o.shape[0], 1)
-        alpha = torch.zeros(o.shape[0], device=device)
-        with torch.no_grad():
-            if hit.any():
-                from ..reference import render_rays_dense  # the oracle sits above data/: import late
-
-                out = render_rays_dense(field, o[hit], d[hit], render_box, step, bg.to(device), chunk=2048)
-                rgb[hit], alpha[hit] = out.rgb, out.opacity
-        images = rgb.clamp(0.0, 1.0).reshape(n, resolution, resolution, 3)
-        return Split(images, Cameras(c2w, intr, resolution, resolution), [f"{prefix}_{k:03d}" for k in range(n)],
-                     alpha.clamp(0.0, 1.0).reshape(n, resolution, resolution))
-
-    return SceneData(name=name, train=split(n_train, phase, "train"), test=split(n_test, phase + 0.5 * _GOLDEN, "test"),
-                     aabb=torch.tensor([[-1.0] * 3, [1.0] * 3], device=device), background=bg.to(device))
