@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import DataError
 from .blender import data_error
 
 # COLMAP model id -> (name, parameter names), as in colmap/src/colmap/sensor/models.h
@@ -92,25 +91,23 @@ def model_name(model_id: int, path: Path, where: str) -> str:
 
 
 def check_model(name: str, path: Path, where: str) -> str:
+    """name if it is in SUPPORTED_MODELS, else DataError."""
     if name not in SUPPORTED_MODELS:
         raise data_error(path, f"{where}: unsupported camera model {name}; supported: {', '.join(SUPPORTED_MODELS)}")
     return name
-
-
-def _read_bytes(path: Path) -> bytes:
-    try:
-        return path.read_bytes()
-    except FileNotFoundError:
-        raise data_error(path, "file not found") from None
-    except OSError as e:
-        raise data_error(path, f"cannot read ({e})") from None
 
 
 class _Buffer:
     """Sequential little-endian reads of a binary file; running past its end raises DataError."""
 
     def __init__(self, path: Path):
-        self.path, self.buf, self.pos = path, _read_bytes(path), 0
+        self.path, self.pos = path, 0
+        try:
+            self.buf = path.read_bytes()
+        except FileNotFoundError:
+            raise data_error(path, "file not found") from None
+        except OSError as e:
+            raise data_error(path, f"cannot read ({e})") from None
 
     def need(self, n: int, what):
         if self.pos + n > len(self.buf):
