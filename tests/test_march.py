@@ -262,11 +262,15 @@ def test_empty_grid_and_no_rays(device):
     bits = build_bitfield(torch.zeros(res, device=device), torch.zeros(1, device=device), 3)
     gen = torch.Generator().manual_seed(0)
     o, d = random_rays(50, gen, AABB)
-    ray_idx, t0, t1, demand = march(o.to(device), d.to(device), AABB.to(device), bits, table, 0.01)
-    assert ray_idx.shape[0] == 0 and int(demand) == 0
-    empty = torch.zeros(0, 3, device=device)
-    ray_idx, t0, t1, demand = march(empty, empty, AABB.to(device), bits, table, 0.01, capacity=5)
-    assert (ray_idx == 0).all() and ray_idx.shape[0] == 5 and int(demand) == 0
+    with ops.poisoned_outputs():
+        ray_idx, t0, t1, demand = march(o.to(device), d.to(device), AABB.to(device), bits, table, 0.01)
+        assert ray_idx.shape[0] == 0 and int(demand) == 0
+        ray_idx, t0, t1, demand = march(o.to(device), d.to(device), AABB.to(device), bits, table, 0.01, capacity=7)
+        assert (ray_idx == 50).all() and (t0 == 0).all() and (t1 == 0).all() and int(demand) == 0  # all padding
+        empty = torch.zeros(0, 3, device=device)
+        ray_idx, t0, t1, demand = march(empty, empty, AABB.to(device), bits, table, 0.01, capacity=5)
+        assert ray_idx.shape[0] == 5 and (ray_idx == 0).all() and (t0 == 0).all() and (t1 == 0).all()
+        assert int(demand) == 0
 
 
 def small_field(device, seed=0):

@@ -1,13 +1,17 @@
-"""benchmarks/profile_render.py on a tiny CPU run: its JSON names the time per view and the traced ops."""
+"""benchmarks/profile_render.py on a tiny CPU run: its JSON names the time per view, the host syncs of one
+view's render and the traced ops."""
 import json
 import math
 
 import pytest
 
-from helpers import load_benchmark, train_tiny
+import gridnerf.bench
+from helpers import cpu_synchronising_calls, load_benchmark, train_tiny
 
 
-def test_profile_render_reports_time_and_trace(tmp_path, one_cli_thread):
+def test_profile_render_reports_time_and_trace(tmp_path, one_cli_thread, monkeypatch):
+    # torch's sync debug mode only exists on CUDA: the CPU guard reports the syncs here instead
+    monkeypatch.setattr(gridnerf.bench, "synchronising_calls", cpu_synchronising_calls)
     run = train_tiny(tmp_path / "run", 10)
     mod = load_benchmark("profile_render")
     out = tmp_path / "profile.json"
@@ -22,6 +26,9 @@ def test_profile_render_reports_time_and_trace(tmp_path, one_cli_thread):
     assert rows["rounds"]["kept_per_ray"] == rows["as_run"]["kept_per_ray"]  # rounds keep the same samples
     assert rows["rounds"]["marched_per_ray"] <= rows["as_run"]["marched_per_ray"]
     assert abs(rows["half"]["psnr"] - rows["as_run"]["psnr"]) < 0.05 and rows["half"]["ms_per_view"] > 0
-    assert res["views"] == 1 and res["chunk"] == 300 and res["syncs"] == []
+    assert res["views"] == 1 and res["chunk"] == 300
+    # the 32x32 view in 4 chunks of <= 300 rays; each chunk syncs twice, for the march's sample count and
+    # the gather of the kept samples (gridnerf/occupancy.py), and nothing else does
+    assert res["syncs"] == ["host sync: __int__", "host sync: nonzero"] * 4 and res["syncs_per_view"] == 8
     assert math.isfinite(res["ms_per_view"]) and res["ms_per_view"] > 0
     assert "_Trilinear" in res["table"] and "_Composite" in res["table"]

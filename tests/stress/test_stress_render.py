@@ -70,8 +70,8 @@ def degenerate_rays(aabb):
 
 
 def in_max_face(o, d, aabb):
-    """Rays lying in a max face of the box (o_a == hi_a with d_a == 0): the slab tests disagree there
-    (see test_rays_in_a_max_face_match_the_reference), so the equality checks leave them to that test."""
+    """Rays lying in a max face of the box (o_a == hi_a with d_a == 0), the slab test's edge case: the
+    equality checks leave them to test_rays_in_a_max_face_match_the_reference."""
     return ((d == 0) & (o == aabb[1].to(o))).any(-1)
 
 
