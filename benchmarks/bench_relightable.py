@@ -1,5 +1,5 @@
 """Relightable training on a procedural multi-light scene: train under lights A, evaluate under unseen
-lights B against the ground truth (gridnerf/data/relightable.py, gridnerf/relight_train.py).
+lights B against the ground truth (gridnerf/scenes/relightable.py, gridnerf/relight/).
 
     python benchmarks/bench_relightable.py                              # CPU-sized defaults
     python benchmarks/bench_relightable.py --steps 3000 --device cuda --out bench_relightable.json
@@ -32,7 +32,7 @@ def _cpu_name() -> str:
 def main(argv=None):
     from gridnerf.configfile import parse_field_override
     from gridnerf.errors import ConfigError
-    from gridnerf.relight_train import RelightTrainConfig
+    from gridnerf.relight import RelightTrainConfig
 
     defaults = RelightTrainConfig()
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -53,7 +53,7 @@ def main(argv=None):
 
     torch.set_num_threads(args.threads)
     from gridnerf.scenes.relightable import make_relightable_scene
-    from gridnerf.relight_train import train_relightable
+    from gridnerf.relight import train_relightable
     from gridnerf.train import resolve_device
 
     dev = resolve_device(args.device)

@@ -98,7 +98,7 @@ def field_march(field, aabb, step, estimator, chunk):
 def _run_setup(args, dev):
     """A trained run: (field, aabb, step, estimator, grid, views, rays (o, d), background, normal_h, head,
     head_source, vc)."""
-    from gridnerf.cli import load_run
+    from gridnerf.cli.runs import load_run
     from gridnerf.rundir import RunDir
     from gridnerf.visibility import MarchGrid, load_head
 
@@ -166,7 +166,7 @@ def main(argv=None):
     from gridnerf.render import render_rays
     from gridnerf.train import resolve_device
     from gridnerf.visibility import VisibilityHead, evaluate_head, head_from_config
-    from gridnerf.visibility_cli import held_out_pairs
+    from gridnerf.cli.visibility import held_out_pairs
 
     dev = resolve_device(args.device)
     setup = _run_setup if args.run else _analytic_setup

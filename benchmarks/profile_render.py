@@ -49,7 +49,7 @@ def main(argv=None) -> int:
         variants.append((name, settings))
 
     from gridnerf.bench import profile_tables, synchronising_calls
-    from gridnerf.cli import load_run
+    from gridnerf.cli.runs import load_run
     from gridnerf.rundir import RunDir
     from gridnerf.train import resolve_device
 

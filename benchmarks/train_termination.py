@@ -88,7 +88,7 @@ def measure(trainer, eps: float, repeats: int) -> dict:
 
 def main(argv=None) -> int:
     from gridnerf.bench import device_name
-    from gridnerf.cli import load_run
+    from gridnerf.cli.runs import load_run
     from gridnerf.rundir import RunDir
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -1,4 +1,5 @@
-"""`gridnerf bench`: run time against error — accelerated vs dense rendering, and time-to-PSNR.
+"""Run time against error — accelerated vs dense rendering, and time-to-PSNR (measured here; the
+`gridnerf bench` command is gridnerf.cli.bench).
 
 Protocol (../shared/BENCHMARK_PROTOCOL.md): device synchronised around every timed region, one warm-up
 view before rendering is timed, compilation and data loading reported apart from training time.
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from .rays import camera_rays
+from .distortion import view_rays
 from .metrics import psnr
 from .reference import render_rays_dense
 
@@ -83,7 +84,7 @@ def time_render(trainer, split_name: str = "test", mode: str = "accelerated", ma
         if mode == "accelerated":
             img, out = trainer.render_view(split, i)
             return img, out.samples_per_ray
-        o, d = camera_rays(cams.c2w[i].to(dev), cams.intrinsics[i].to(dev), cams.width, cams.height)
+        o, d = view_rays(cams, i, dev, getattr(trainer, "direction_cache", None))
         out = render_rays_dense(field, o, d, trainer.aabb, trainer.eval_step_size, trainer.background,
                                 chunk=trainer.cfg.render.chunk)
         return out.rgb.reshape(cams.height, cams.width, 3), out.samples_per_ray
@@ -264,84 +265,3 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
         _train_curve(name, vcfg, scene, budgets, eval_views, bench, save, log)
     plot(bench, out / "bench.png")
     return bench
-
-
-def register(subparsers) -> None:
-    """`gridnerf bench`: hooked into gridnerf.cli through its PLUGINS list."""
-    p = subparsers.add_parser("bench", help="run time against error: accelerated vs dense, time-to-PSNR")
-    p.add_argument("--compare-dense", action="store_true",
-                   help="also render with the dense reference and train a run without skipping")
-    src = p.add_mutually_exclusive_group()
-    src.add_argument("--data", metavar="PATH", help="dataset folder (Blender or instant-ngp transforms)")
-    src.add_argument("--scene", metavar="NAME", help="built-in procedural scene")
-    src.add_argument("--run", metavar="RUN", help="benchmark an existing run instead of training")
-    p.add_argument("--config", metavar="PRESET", help="preset name or TOML path (default: default)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
-    p.add_argument("--no-skip-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key of the run without skipping only (with --compare-dense), e.g. "
-                        "fewer rays a step: a batch that marches the whole box costs ~40x the samples")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None)
-    p.add_argument("--budgets", default="10,30,60,120", help="training budgets in seconds (comma separated)")
-    p.add_argument("--render-views", type=int, default=0, help="test views to render (0 = all)")
-    p.add_argument("--eval-views", type=int, default=0, help="test views for time-to-PSNR points (0 = all)")
-    p.add_argument("--dense-views", type=int, default=None,
-                   help="test views for the (slow) dense reference (default: --render-views)")
-    p.add_argument("--compare-views", type=int, default=2,
-                   help="test views written as ground truth | render | 4x error PNGs (default 2)")
-    p.add_argument("--repeats", type=int, default=3,
-                   help="timed passes over the rendered views; the median is reported (default 3)")
-    p.add_argument("--out", required=True, metavar="DIR", help="where bench.json and bench.png go")
-    p.set_defaults(func=cmd_bench)
-
-
-def cmd_bench(args) -> int:
-    from .cli import _scene_extra, load_run
-    from .configfile import resolve_config, validate
-    from .errors import ConfigError
-
-    try:
-        budgets = sorted(float(b) for b in args.budgets.split(","))
-    except ValueError:
-        raise ConfigError(f"--budgets {args.budgets!r}: expected seconds separated by commas") from None
-    if not budgets or budgets[0] <= 0:
-        raise ConfigError("--budgets: every budget must be > 0 seconds")
-    if args.repeats < 1:
-        raise ConfigError(f"--repeats {args.repeats}: expected at least 1 timed pass")
-    if args.no_skip_set and (args.run or not args.compare_dense):
-        raise ConfigError("--no-skip-set configures the run without skipping: it needs --compare-dense "
-                          "and a training bench (not --run)")
-    out = Path(args.out)
-    no_skip_cfg = None
-    if args.run:
-        from .rundir import RunDir
-
-        trainer = load_run(RunDir(args.run), args.device)
-        cfg, scene = trainer.cfg, trainer.scene
-    else:
-        sets = list(args.set) + ([f"train.device={args.device}"] if args.device else [])
-        cfg = resolve_config(args.config, sets, _scene_extra(args))
-        validate(cfg)
-        if args.no_skip_set:
-            if not cfg.occupancy.enabled:
-                raise ConfigError("--no-skip-set: this config does not skip (occupancy.enabled is false), so no "
-                                  "run without skipping is trained")
-            no_skip_cfg = resolve_config(args.config, sets + ["occupancy.enabled=false"] + list(args.no_skip_set),
-                                         _scene_extra(args))
-            validate(no_skip_cfg)
-            if no_skip_cfg.occupancy.enabled:
-                raise ConfigError("--no-skip-set occupancy.enabled=true: the run without skipping must not skip")
-        from .train import resolve_device, scene_from_config
-
-        scene = scene_from_config(cfg, resolve_device(cfg.train.device))
-        trainer = None
-    bench = run_bench(cfg, scene, out, budgets, args.compare_dense, args.render_views, args.eval_views, trainer,
-                      dense_views=args.dense_views, compare_views=args.compare_views, no_skip_cfg=no_skip_cfg,
-                      repeats=args.repeats)
-    acc = bench["accelerated"]
-    print(f"bench ({bench['card']}): accelerated {acc['psnr']:.2f} dB, {acc['ms_per_view']:.1f} ms/view, "
-          f"{acc['samples_per_ray']:.1f} samples/ray", end="")
-    if "dense" in bench:
-        print(f"; dense {bench['dense']['psnr']:.2f} dB, {bench['dense']['ms_per_view']:.1f} ms/view; "
-              f"speedup {bench['speedup']:.1f}x, skipped {100 * bench['skipped_fraction']:.1f}% of samples", end="")
-    print(f" -> {out / 'bench.json'}")
-    return 0

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from .occupancy_rule import DEFAULT_THRESHOLD, cell_occupied
+
 
 def vertex_points(aabb: torch.Tensor, res) -> torch.Tensor:
     """The vertex lattice [X, Y, Z, 3] over aabb that the kernels use: vertex i of axis a sits at
@@ -33,17 +35,11 @@ def density_grid(field, resolution=None, chunk: int = 1 << 18, aabb: torch.Tenso
 
 
 @torch.no_grad()
-def occupancy_from_density(density: torch.Tensor, cells, step: float, threshold: float = 1e-3) -> torch.Tensor:
-    """A conservative cell occupancy [Ox, Oy, Oz] (uint8) from a vertex density grid: a cell is occupied
-    when the max of the density over the vertices of the cells it overlaps, times step, exceeds threshold.
-    Trilinear interpolation never exceeds the vertex max, so skipping a cell marked empty loses at most
-    threshold of optical depth per sample there."""
-    if isinstance(cells, int):
-        cells = (cells,) * 3
-    d = density[None, None].float()
-    # Max over each cell's 8 vertices, then resample to the requested cell count (max pooling ratio).
-    vmax = torch.nn.functional.max_pool3d(d, kernel_size=2, stride=1)  # [1,1,X-1,Y-1,Z-1] per vertex cell
-    out = torch.nn.functional.adaptive_max_pool3d(vmax, tuple(cells))
-    # adaptive pooling windows may not cover partial overlaps: dilate by one cell to stay conservative.
-    out = torch.nn.functional.max_pool3d(out, kernel_size=3, stride=1, padding=1)
-    return (out[0, 0] * step > threshold).to(torch.uint8)
+def occupancy_from_density(density: torch.Tensor, cells, step: float,
+                           threshold: float = DEFAULT_THRESHOLD) -> torch.Tensor:
+    """A conservative cell occupancy [Ox, Oy, Oz] (uint8) from a vertex density grid [X, Y, Z], by the
+    occupancy rule (gridnerf.occupancy_rule.cell_occupied): a cell is occupied when a step of length `step`
+    through the densest vertex around it is more opaque than `threshold` (an opacity; callers pass their
+    config's). Trilinear interpolation never exceeds the vertex max, so skipping a cell marked empty loses at
+    most `threshold` of opacity per step there."""
+    return cell_occupied(density, cells, step, threshold).to(torch.uint8)

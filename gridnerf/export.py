@@ -12,6 +12,7 @@ import torch
 
 from .files import atomic_write, atomic_write_bytes
 from .errors import GridNerfError
+from .occupancy_rule import occupied
 
 
 @dataclass
@@ -201,6 +202,6 @@ def write_vti(path: Path, grid: DensityGrid, arrays: dict[str, np.ndarray]) -> N
 
 
 def occupancy_from_density(density: np.ndarray, step: float, threshold: float) -> np.ndarray:
-    """1 where a marching step of length `step` at this density is more opaque than `threshold`
-    (the occupancy grid's criterion, 1 - exp(-sigma * step) > threshold), else 0."""
-    return (1.0 - np.exp(-density.astype(np.float64) * step) > threshold).astype(np.uint8)
+    """1 where a marching step of length `step` at this density is more opaque than `threshold` (the
+    occupancy rule, gridnerf.occupancy_rule: 1 - exp(-sigma * step) > threshold), else 0; same shape."""
+    return occupied(np.asarray(density), step, threshold).astype(np.uint8)

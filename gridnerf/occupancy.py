@@ -13,6 +13,7 @@ import math
 import torch
 from torch import nn
 
+from .occupancy_rule import DEFAULT_THRESHOLD, density_threshold
 from .ops import build_bitfield, decayed_max, level_table, march, scatter_max
 from .rays import project, ray_aabb_intersect
 from .sampling import optical_depth_before, transmittance_before
@@ -30,7 +31,8 @@ class OccupancyGrid(nn.Module):
 
     Buffers: `density` [X, Y, Z] float32, the decayed maximum of sigma at jittered points per cell (UNSEEN for
     cells no camera sees); `bitfield` [bytes] uint8, cells with density > `threshold` [1] = min(mean density,
-    tau / step) (so sigma * step is tested against min(mean, tau)) and `n_levels - 1` coarser any-child levels;
+    density_threshold(tau, step)) (gridnerf.occupancy_rule: a step through the cell more opaque than tau, or
+    denser than the mean) and `n_levels - 1` coarser any-child levels;
     `aabb` [2, 3] the grid box (tightened by `tighten`), `scene_aabb` the box it started from; `n_updates`.
     Until warm-up ends every seen cell counts as occupied.
 
@@ -39,9 +41,9 @@ class OccupancyGrid(nn.Module):
     """
 
     def __init__(self, aabb: torch.Tensor, resolution=128, levels: int = 4, step: float | None = None,
-                 update_every: int = 16, warmup_steps: int = 256, decay: float = 0.95, threshold: float = 0.01,
-                 tighten_box: bool = False, max_samples: int = 1 << 18, early_stop_eps: float = 1e-4,
-                 seed: int = 0, tighten_step: int = 0, round_samples: int = 0):
+                 update_every: int = 16, warmup_steps: int = 256, decay: float = 0.95,
+                 threshold: float = DEFAULT_THRESHOLD, tighten_box: bool = False, max_samples: int = 1 << 18,
+                 early_stop_eps: float = 1e-4, seed: int = 0, tighten_step: int = 0, round_samples: int = 0):
         super().__init__()
         aabb = aabb.detach().float().clone()
         res = as_resolution(resolution)
@@ -50,7 +52,8 @@ class OccupancyGrid(nn.Module):
         self.update_every = update_every
         self.warmup_steps = warmup_steps
         self.decay = decay
-        self.tau = threshold
+        self.tau = threshold  # an opacity per step (occupancy_rule)
+        density_threshold(threshold, self.step)  # ConfigError now for a tau outside [0, 1)
         self.tighten_box = tighten_box
         self.tighten_step = tighten_step  # tighten at the first update past warm-up and this step
         self.max_samples = max_samples
@@ -188,12 +191,13 @@ class OccupancyGrid(nn.Module):
 
     @torch.no_grad()
     def rebuild(self, step: int, recompute_threshold: bool = True) -> None:
-        """Threshold [1] = min(mean seen density, tau / step) and bitfield from the density [X, Y, Z], as
-        update(step) sets them; during warm-up (step < warmup_steps) every seen cell is occupied. No host sync."""
+        """Threshold [1] = min(mean seen density, density_threshold(tau, step)) and bitfield from the density
+        [X, Y, Z], as update(step) sets them; during warm-up (step < warmup_steps) every seen cell is occupied.
+        No host sync."""
         if recompute_threshold:
             seen = self.density >= 0
             mean = self.density.clamp(min=0.0).sum() / seen.sum().clamp(min=1)
-            self.threshold = torch.clamp(mean, max=self.tau / self.step).reshape(1)
+            self.threshold = torch.clamp(mean, max=density_threshold(self.tau, self.step)).reshape(1)
         # During warm-up nothing is skipped yet: a young field's density says little, and a voxel grid only
         # learns where rays sample, so skipping early would freeze empty-looking cells that hold matter.
         marching = torch.full_like(self.threshold, UNSEEN / 2) if step < self.warmup_steps else self.threshold

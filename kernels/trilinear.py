@@ -13,7 +13,7 @@ wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def _cell(c: Any, res: int):
+def cell_and_fraction(c: Any, res: int):
     """Clamp a coordinate into [0, res-1]; return (lower index, fraction) of its cell."""
     zero = type(c)(0.0)
     top = type(c)(float(res - 1))
@@ -24,7 +24,7 @@ def _cell(c: Any, res: int):
 
 
 @wp.func
-def _corner(base: int, bit: int, res: int):
+def clamped_corner(base: int, bit: int, res: int):
     return wp.min(base + bit, res - 1)
 
 
@@ -41,8 +41,8 @@ def corner_weight(corner: int, fx: Any, fy: Any, fz: Any):
 @wp.func
 def corner_index(corner: int, bx: int, by: int, bz: int, res_x: int, res_y: int, res_z: int):
     """Flat index (x slowest, z fastest) of cell corner `corner` of the cell whose lower corner is b."""
-    return ((_corner(bx, corner >> 2, res_x) * res_y + _corner(by, (corner >> 1) & 1, res_y)) * res_z
-            + _corner(bz, corner & 1, res_z))
+    return ((clamped_corner(bx, corner >> 2, res_x) * res_y + clamped_corner(by, (corner >> 1) & 1, res_y)) * res_z
+            + clamped_corner(bz, corner & 1, res_z))
 
 
 @wp.kernel
@@ -55,9 +55,9 @@ def trilinear_forward(
     out: wp.array2d(dtype=Any),
 ):
     i, f = wp.tid()
-    bx, fx = _cell(coords[i, 0], res_x)
-    by, fy = _cell(coords[i, 1], res_y)
-    bz, fz = _cell(coords[i, 2], res_z)
+    bx, fx = cell_and_fraction(coords[i, 0], res_x)
+    by, fy = cell_and_fraction(coords[i, 1], res_y)
+    bz, fz = cell_and_fraction(coords[i, 2], res_z)
     acc = type(fx)(0.0)
     for corner in range(8):
         v = corner_index(corner, bx, by, bz, res_x, res_y, res_z)
@@ -76,9 +76,9 @@ def trilinear_backward(
 ):
     """grad_grid must be zeroed before the launch: it is accumulated with atomics."""
     i, f = wp.tid()
-    bx, fx = _cell(coords[i, 0], res_x)
-    by, fy = _cell(coords[i, 1], res_y)
-    bz, fz = _cell(coords[i, 2], res_z)
+    bx, fx = cell_and_fraction(coords[i, 0], res_x)
+    by, fy = cell_and_fraction(coords[i, 1], res_y)
+    bz, fz = cell_and_fraction(coords[i, 2], res_z)
     g = grad_out[i, f]
     for corner in range(8):
         v = corner_index(corner, bx, by, bz, res_x, res_y, res_z)

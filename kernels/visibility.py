@@ -29,7 +29,7 @@ from typing import Any
 import warp as wp
 
 from .composite import kahan_add, one_minus_exp_neg, sanitized_tau
-from .trilinear import _cell, _corner, corner_index, corner_weight
+from .trilinear import cell_and_fraction, clamped_corner, corner_index, corner_weight
 
 
 @wp.func
@@ -37,13 +37,13 @@ def _density_at(density: wp.array3d(dtype=Any), cx: Any, cy: Any, cz: Any):
     rx = density.shape[0]
     ry = density.shape[1]
     rz = density.shape[2]
-    bx, fx = _cell(cx, rx)
-    by, fy = _cell(cy, ry)
-    bz, fz = _cell(cz, rz)
+    bx, fx = cell_and_fraction(cx, rx)
+    by, fy = cell_and_fraction(cy, ry)
+    bz, fz = cell_and_fraction(cz, rz)
     acc = type(fx)(0.0)
     for corner in range(8):
         acc += corner_weight(corner, fx, fy, fz) * density[
-            _corner(bx, corner >> 2, rx), _corner(by, (corner >> 1) & 1, ry), _corner(bz, corner & 1, rz)]
+            clamped_corner(bx, corner >> 2, rx), clamped_corner(by, (corner >> 1) & 1, ry), clamped_corner(bz, corner & 1, rz)]
     return acc
 
 
@@ -268,9 +268,9 @@ def head_inputs(
     coords[i, 0] = cx
     coords[i, 1] = cy
     coords[i, 2] = cz
-    bx, fx = _cell(cx, res_x)
-    by, fy = _cell(cy, res_y)
-    bz, fz = _cell(cz, res_z)
+    bx, fx = cell_and_fraction(cx, res_x)
+    by, fy = cell_and_fraction(cy, res_y)
+    bz, fz = cell_and_fraction(cz, res_z)
     n_feat = grid.shape[1]
     for f in range(n_feat):
         acc = zero

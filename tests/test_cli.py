@@ -20,6 +20,7 @@ import pytest
 import torch
 
 from gridnerf import cli
+from gridnerf.cli import parser as cli_parser
 from gridnerf.checkpoint import load_checkpoint
 
 from helpers import assert_error, decode_mp4, gridnerf, make_blender, snapshot, write_png as _write_png
@@ -61,7 +62,7 @@ def test_demo_preset_trains_spheres_past_28_db_and_skipping_keeps_its_psnr(tmp_p
     m = json.loads((tmp_path / "demo" / "metrics.json").read_text())
     assert m["steps"] == 400 and len(m["per_view"]) == 8
     assert m["psnr"] >= 28.0, m["psnr"]
-    from gridnerf.cli import load_run
+    from gridnerf.cli.runs import load_run
     from gridnerf.rays import camera_rays
     from gridnerf.metrics import psnr
     from gridnerf.reference import render_rays_dense
@@ -172,7 +173,7 @@ def test_export_mesh_and_grid(tiny_run, tmp_path):
     vol = dens.reshape(24, 24, 24, order="F")
     assert vol[12, 12, 12] > vol[0, 0, 0]
     from gridnerf.export import sample_density
-    from gridnerf.cli import load_run
+    from gridnerf.cli.runs import load_run
     from gridnerf.rundir import RunDir
 
     tr = load_run(RunDir(tiny_run))
@@ -280,7 +281,7 @@ def test_sigint_writes_checkpoint_and_exits_130(tmp_path):
 
 def test_no_arguments_means_train_default(monkeypatch):
     seen = {}
-    monkeypatch.setattr(cli, "cmd_train", lambda args: seen.setdefault("args", args) and 0)
+    monkeypatch.setattr("gridnerf.cli.train.cmd_train", lambda args: seen.setdefault("args", args) and 0)
     rc, out, err = gridnerf()
     assert rc == 0 and seen["args"].command == "train"
     assert seen["args"].config is None and seen["args"].out is None and seen["args"].data is None
@@ -330,7 +331,7 @@ def test_plugin_registration(monkeypatch):
 
     mod.register = register
     monkeypatch.setitem(sys.modules, "gridnerf_fake_plugin", mod)
-    monkeypatch.setattr(cli, "PLUGINS", cli.PLUGINS + [("fake", "gridnerf_fake_plugin"),
+    monkeypatch.setattr(cli_parser, "PLUGINS", cli_parser.PLUGINS + [("fake", "gridnerf_fake_plugin"),
                                                        ("ghost", "gridnerf_no_such_module")])
     assert gridnerf("fake")[0] == 7
     assert gridnerf("fake", "--debug")[0] == 7
@@ -341,23 +342,23 @@ def test_plugin_that_fails_to_import_does_not_break_the_cli(tmp_path, monkeypatc
     pkg = tmp_path / "gridnerf_bad_plugin.py"
     pkg.write_text("import gridnerf_missing_dependency_xyz\n\ndef register(sub):\n    pass\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setattr(cli, "PLUGINS", cli.PLUGINS + [("broken", "gridnerf_bad_plugin")])
+    monkeypatch.setattr(cli_parser, "PLUGINS", cli_parser.PLUGINS + [("broken", "gridnerf_bad_plugin")])
     assert_error(gridnerf("broken", "x"), "'broken' is unavailable", "gridnerf_missing_dependency_xyz")
     assert gridnerf("--help")[0] == 0
     assert_error(gridnerf("train", "--steps", "0", "--out", tmp_path / "r"), "train.steps")
 
 
 def test_shipped_plugins_are_registered():
+    """Every PLUGINS module ships and registers its subcommands: a moved or renamed module would otherwise
+    drop them silently (the CLI skips a module it cannot find)."""
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    for name, module in cli.PLUGINS:
-        try:
-            present = importlib.util.find_spec(module) is not None
-        except ModuleNotFoundError:
-            present = False
-        if present and hasattr(importlib.import_module(module), "register"):
-            for n in name.split():
-                assert n in sub.choices, n
+    assert cli_parser.PLUGINS
+    for name, module in cli_parser.PLUGINS:
+        assert importlib.util.find_spec(module) is not None, module
+        assert hasattr(importlib.import_module(module), "register"), module
+        for n in name.split():
+            assert n in sub.choices, n
 
 
 # --------------------------------------------------------------------------- bad input: data

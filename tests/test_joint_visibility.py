@@ -84,7 +84,7 @@ def test_joint_head_learns(scene):
     """After joint training the head is much closer to a march of the final density than it was at init,
     on held-out pairs near the surfaces the camera rays see (where it is trained, 75 % of its samples)."""
     from gridnerf.visibility import SEED_OFFSET, MarchGrid, seeded_head
-    from gridnerf.visibility_cli import _surface_rays, held_out_stats
+    from gridnerf.cli.visibility import held_out_stats, surface_rays
 
     c = cfg("train.steps=60", *JOINT, "visibility.warmup_steps=20", "visibility.batch=1024",
             "visibility.refresh_every=4")
@@ -95,7 +95,7 @@ def test_joint_head_learns(scene):
     tr.train(steps=60)
     assert tr.visibility.steps == 40
     grid = MarchGrid.from_field(tr.field)
-    rays = _surface_rays(tr, 2048)
+    rays = surface_rays(tr, 2048)
     stats = lambda head: held_out_stats(head, grid, rays, 4000, 2 * grid.step, torch.Generator().manual_seed(3))
     before, after = stats(init), stats(tr.visibility.head)
     assert after["mean_abs_v"] < 0.7 * before["mean_abs_v"], (before, after)

@@ -103,14 +103,23 @@ def test_head_shadows_match_march_on_tiny_scene():
 
 
 def test_point_and_env_lights_render():
+    """A point light: linear in its intensity (ambient 0), the sphere dark when the light sits behind it
+    and lit when it sits at the camera; one bounce only adds light."""
+    torch.manual_seed(0)
     f = analytic_field("sphere")
     grid = MarchGrid.from_density_fn(f.density, AABB, 24)
     c2w, intr = _views(1, 16)
     kw = dict(normal_h=0.05, bias=0.1, ambient=0.0)
-    img = relight_view(f, c2w[0], intr, 16, 16, AABB, 0.02, parse_light("point:0,0,2", 4.0),
-                       march_visibility(grid), **kw)
+
+    def view(light, **extra):
+        return relight_view(f, c2w[0], intr, 16, 16, AABB, 0.02, light, march_visibility(grid), **kw, **extra)
+
+    img = view(parse_light("point:0,0,2", 4.0))
     assert img.shape == (16, 16, 3) and torch.isfinite(img).all() and img.max() > 0.05
+    torch.testing.assert_close(view(parse_light("point:0,0,2", 8.0)), (2 * img).clamp(0, 1), rtol=0, atol=1e-6)
+    cam = ",".join(f"{v:.4f}" for v in c2w[0, :3, 3].tolist())
+    behind = ",".join(f"{-v:.4f}" for v in c2w[0, :3, 3].tolist())
+    assert view(parse_light(f"point:{cam}", 4.0)).max() > 0.05 and view(parse_light(f"point:{behind}", 4.0)).max() == 0
     light = directional_light(30.0, 10.0)
-    bounce = relight_view(f, c2w[0], intr, 16, 16, AABB, 0.02, light, march_visibility(grid),
-                          indirect_samples=2, **kw)
-    assert torch.isfinite(bounce).all()
+    direct, bounce = view(light), view(light, indirect_samples=2)
+    assert torch.isfinite(bounce).all() and (bounce >= direct - 1e-6).all() and (bounce > direct + 1e-3).any()

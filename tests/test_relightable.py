@@ -8,9 +8,9 @@ from gridnerf.scenes.relightable import (AlbedoScene, GroundTruthSurface, make_r
                                        shade_true, true_surface, true_visibility)
 from gridnerf.scenes.analytic import fibonacci_sphere, look_at
 from gridnerf.metrics import psnr
-from gridnerf.relight import Light, density_normals, direct_light, directional_light, march_visibility, relight_view
-from gridnerf.relight_train import (RelightTrainConfig, RelightTrainer, SdfRelightField, ShadingDistiller,
-                                    signed_distance_from_solid, train_relightable, view_surfaces, visibility_hull)
+from gridnerf.relight import (Light, RelightTrainConfig, RelightTrainer, SdfRelightField, ShadingDistiller,
+                              density_normals, direct_light, directional_light, march_visibility, relight_view,
+                              signed_distance_from_solid, train_relightable, view_surfaces, visibility_hull)
 from gridnerf.twins import box_chord, constant_chord_closed_form, sphere_chord
 from gridnerf.visibility import MarchGrid, VisibilityHead
 

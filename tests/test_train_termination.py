@@ -28,7 +28,7 @@ def test_train_termination_reports_the_samples_behind_the_cutoff(tmp_path, one_c
     assert 0.0 <= res["behind_fraction"] <= 1.0 and 0 < res["colour_ms"] and 0 < res["colour_share"] < 1
     assert abs(res["saving_bound"] - res["behind_fraction"] * res["colour_share"]) < 1e-12
 
-    from gridnerf.cli import load_run
+    from gridnerf.cli.runs import load_run
     from gridnerf.rundir import RunDir
 
     trainer = load_run(RunDir(run), "cpu")

@@ -62,7 +62,7 @@ def relit(run: Path) -> dict:
 # --------------------------------------------------------------------------- distill
 
 def test_distill_writes_the_head_and_prints_its_metrics(distilled):
-    from gridnerf.cli import load_run
+    from gridnerf.cli.runs import load_run
     from gridnerf.rundir import RunDir
     from gridnerf.visibility import load_head
 

@@ -21,11 +21,11 @@ W, H = 320, 240
 @pytest.fixture(scope="module")
 def trained():
     """The `tiny` preset (built-in sphere scene, 16^3 grid, occupancy grid on), 60 steps (~10 s on CPU)."""
-    from gridnerf.cli import _quiet_warp
+    from gridnerf.cli.runs import quiet_warp
     from gridnerf.configfile import resolve_config
     from gridnerf.train import Trainer
 
-    _quiet_warp()
+    quiet_warp()
     cfg = resolve_config("tiny", ["train.steps=60", "occupancy.max_samples=16384", "train.device=cpu"])
     tr = Trainer(cfg)
     tr.train()
@@ -287,16 +287,16 @@ def test_visibility_view_shows_the_head_relight_uses(trained, tmp_path, monkeypa
 
     from gridnerf.config import VisibilityConfig
     from gridnerf.visibility import head_from_config, save_head
-    from gridnerf.viz.command import _visibility_head
+    from gridnerf.viz.views import visibility_head
 
     vc = VisibilityConfig(resolution=6, feat_dim=3, hidden=16, layers=2, probe_samples=0)
     torch.manual_seed(0)
     joint, distilled = head_from_config(vc, trained.aabb), head_from_config(vc, trained.aabb)
     monkeypatch.setattr(trained, "visibility", SimpleNamespace(head=joint), raising=False)
-    head, source = _visibility_head(trained, tmp_path)
+    head, source = visibility_head(trained, tmp_path)
     assert head is joint and source == "joint"
     save_head(distilled, vc, tmp_path / "visibility.pt")
-    head, source = _visibility_head(trained, tmp_path)
+    head, source = visibility_head(trained, tmp_path)
     assert source == "visibility.pt"
     x = torch.rand(20, 3) * 0.5
     w = torch.nn.functional.normalize(torch.randn(20, 3), dim=-1)
@@ -339,13 +339,14 @@ def test_render_widgets_and_all_levels(trained, level, tmp_path, no_display):
 
 
 def _build(trained, what, **kw):
-    from gridnerf.viz.command import DEFAULT_MAX_CELLS, _View
+    from gridnerf.viz.command import DEFAULT_MAX_CELLS
+    from gridnerf.viz.views import View
 
     opts = dict(off_screen=True, window_size=(W, H), level=None, threshold=None, save=None, cameras=False,
                 thumbnails=False, split="train", slice_at=0.5, axis="all", point=None, colour="solid",
                 widgets=True)
     opts.update(kw)
-    view = _View(trained, DEFAULT_MAX_CELLS, None, lambda s: None)
+    view = View(trained, DEFAULT_MAX_CELLS, None, lambda s: None)
     return getattr(view, what)(_scenes(), **opts)
 
 

@@ -5,6 +5,7 @@
 - `gridnerf.viz.scenes`: the pyvista plotters (imports pyvista; `require_pyvista()` says which extra
   to install when it is missing).
 - `gridnerf.viz.command`: `gridnerf inspect` (`add_parser`, `run`, and `inspect()` for a Trainer).
+- `gridnerf.viz.views`: what each `--what` builds (`View`, one plotter a view; `visibility_head`).
 """
 from __future__ import annotations
 

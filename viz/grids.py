@@ -260,17 +260,17 @@ def unpack_bitfield(bits, level_shapes) -> list[np.ndarray]:
 
 
 def occupancy_from_density(density: Volume, cells: int, step: float, threshold: float) -> OccupancyLevel:
-    """A single-level occupancy derived from a density volume (for runs without an estimator): a cell is
-    occupied when a marching step through the densest vertex around it is more opaque than
-    threshold (gridnerf.ops.occupancy_from_density, conservative)."""
-    from ..density_grid import occupancy_from_density as occ_fn
+    """A single-level occupancy derived from a density volume (for runs without an estimator), by the
+    occupancy rule (gridnerf.occupancy_rule.cell_occupied, conservative): a cell is occupied when a step of
+    length `step` through the densest vertex around it is more opaque than `threshold` (an opacity, the run's
+    occupancy.threshold). Its density is that vertex max, the value the rule tested."""
+    from ..occupancy_rule import cell_max_density, occupied
 
     d = torch.from_numpy(np.ascontiguousarray(density.as_points().values, dtype=np.float32))
-    occ = occ_fn(d, cells, step, threshold).numpy().astype(bool)
+    dmax = cell_max_density(d, cells).numpy()
     box = density.as_points().bounds
-    pooled = torch.nn.functional.adaptive_max_pool3d(d[None, None], occ.shape)[0, 0].numpy()
-    return OccupancyLevel(0, _cells_volume(occ, box, "occupied"), _cells_volume(pooled, box, "density"),
-                          source="density")
+    return OccupancyLevel(0, _cells_volume(occupied(dmax, step, threshold), box, "occupied"),
+                          _cells_volume(dmax, box, "density"), source="density")
 
 
 def occupancy_levels(estimator) -> list[OccupancyLevel]:

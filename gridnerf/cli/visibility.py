@@ -43,17 +43,17 @@ def register(sub) -> None:
 
 
 def _at_least(name: str, value, low) -> None:
-    from .errors import ConfigError
+    from ..errors import ConfigError
 
     if value < low:
         raise ConfigError(f"{name} must be >= {low}, not {value}")
 
 
-def _surface_rays(trainer, n: int):
+def surface_rays(trainer, n: int):
     """n random training rays rendered with no background: (o, d [n, 3], depth, opacity [n])."""
     import torch
 
-    from .render import render_rays
+    from ..render import render_rays
 
     o, d = trainer.sample_batch(n)[:2]
     with torch.no_grad():
@@ -67,7 +67,7 @@ def held_out_pairs(grid, rays, pairs: int, jitter: float, generator):
     grid's box, w uniform on the sphere; all randomness from `generator`."""
     import torch
 
-    from .visibility import points_from_rays, sample_directions
+    from ..visibility import points_from_rays, sample_directions
 
     x = points_from_rays(*rays, pairs, jitter, generator)
     x = torch.minimum(torch.maximum(x, grid.aabb[0]), grid.aabb[1])
@@ -76,7 +76,7 @@ def held_out_pairs(grid, rays, pairs: int, jitter: float, generator):
 
 def held_out_stats(head, grid, rays, pairs: int, jitter: float, generator) -> dict:
     """evaluate_head on held_out_pairs(grid, rays, pairs, jitter, generator)."""
-    from .visibility import evaluate_head
+    from ..visibility import evaluate_head
 
     return evaluate_head(head, grid, *held_out_pairs(grid, rays, pairs, jitter, generator))
 
@@ -90,9 +90,9 @@ def _summary(stats: dict, seconds: float | None, path) -> str:
 def cmd_distill(args) -> int:
     import torch
 
-    from .cli import load_run
-    from .rundir import RunDir
-    from .visibility import SEED_OFFSET, Distiller, MarchGrid, save_head, seeded_head
+    from ..rundir import RunDir
+    from ..visibility import SEED_OFFSET, Distiller, MarchGrid, save_head, seeded_head
+    from .runs import load_run
 
     _at_least("--steps", args.steps, 1)
     _at_least("--batch", args.batch, 0)
@@ -116,7 +116,7 @@ def cmd_distill(args) -> int:
     dist = Distiller(head, grid=grid, lr=vc.lr, lr_grid=vc.lr_grid, batch=vc.batch,
                      uniform_fraction=vc.uniform_fraction, refresh_every=0,
                      generator=torch.Generator(device=dev).manual_seed(seed))
-    rays = _surface_rays(trainer, 1 << 16)
+    rays = surface_rays(trainer, 1 << 16)
     for i in range(args.steps):
         idx = torch.randint(0, rays[0].shape[0], (vc.batch,), device=dev, generator=gen)
         loss = dist.step(tuple(r[idx] for r in rays))
@@ -125,7 +125,7 @@ def cmd_distill(args) -> int:
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     seconds = time.perf_counter() - t0
-    stats = held_out_stats(head, grid, _surface_rays(trainer, 1 << 15), args.eval_pairs, dist.jitter, gen)
+    stats = held_out_stats(head, grid, surface_rays(trainer, 1 << 15), args.eval_pairs, dist.jitter, gen)
     stats.update(steps=args.steps, distill_seconds=seconds, source="distill", final_loss=float(loss),
                  non_finite_steps=int(dist.non_finite))
     save_head(head, vc, run.path / HEAD_FILE, stats)
@@ -141,7 +141,7 @@ def save_joint_head(trainer, run, pairs: int = 1 << 15, n_rays: int = 1 << 14) -
     off). The Trainer's generator is left as it was."""
     import torch
 
-    from .visibility import SEED_OFFSET, MarchGrid, save_head
+    from ..visibility import SEED_OFFSET, MarchGrid, save_head
 
     jd = getattr(trainer, "visibility", None)
     if jd is None:
@@ -155,7 +155,7 @@ def save_joint_head(trainer, run, pairs: int = 1 << 15, n_rays: int = 1 << 14) -
     grid = MarchGrid.from_field(trainer.field, vc.grid_resolution or None, aabb=trainer.aabb)  # the head's box
     g_state = trainer.generator.get_state()
     try:
-        rays = _surface_rays(trainer, n_rays)
+        rays = surface_rays(trainer, n_rays)
     finally:
         trainer.generator.set_state(g_state)
     gen = torch.Generator(device=trainer.device).manual_seed(trainer.cfg.train.seed + SEED_OFFSET + 2)
@@ -175,12 +175,12 @@ def cmd_relight(args) -> int:
     import numpy as np
     import torch
 
-    from .files import atomic_write_bytes
-    from .cli import load_run, write_video
-    from .errors import GridNerfError
-    from .relight import head_visibility, light_orbit, march_visibility, parse_light, relight_view
-    from .rundir import RunDir
-    from .visibility import MarchGrid, load_head
+    from ..errors import GridNerfError
+    from ..files import atomic_write_bytes
+    from ..relight import head_visibility, light_orbit, march_visibility, parse_light, relight_view
+    from ..rundir import RunDir
+    from ..visibility import MarchGrid, load_head
+    from .runs import load_run, write_video
 
     for name, value, low in (("--intensity", args.intensity, 0.0), ("--ambient", args.ambient, 0.0),
                              ("--env-samples", args.env_samples, 1), ("--indirect", args.indirect, 0),
@@ -243,4 +243,5 @@ def cmd_relight(args) -> int:
     return 0
 
 
-__all__ = ["register", "cmd_distill", "cmd_relight", "save_joint_head", "held_out_pairs", "held_out_stats"]
+__all__ = ["register", "cmd_distill", "cmd_relight", "save_joint_head", "surface_rays", "held_out_pairs",
+           "held_out_stats"]

@@ -1,0 +1,63 @@
+"""`gridnerf export`: a run's density as a marching-cubes mesh (.ply / .obj) and a VTK grid (.vti)."""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+from ..errors import ConfigError
+from .report import PROG
+from .runs import load_run
+
+
+def register(sub, common) -> None:
+    p = sub.add_parser("export", parents=[common], help="marching-cubes mesh (.ply/.obj) and density grid (.vti)")
+    p.add_argument("run", metavar="RUN")
+    p.add_argument("--mesh", metavar="OUT.ply|OUT.obj")
+    p.add_argument("--grid", metavar="OUT.vti", help="VTK ImageData with density and occupancy (ParaView)")
+    p.add_argument("--resolution", type=int, metavar="N", help="samples per axis (default: the field's grid)")
+    p.add_argument("--level", type=float, help="density iso-level (default: ln 2 / voxel size)")
+    p.add_argument("--device", metavar="DEV")
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_export(args) -> int:
+    from .. import export as ex
+    from ..rundir import RunDir
+
+    for p, kinds in ((args.mesh, (".ply", ".obj")), (args.grid, (".vti",))):
+        if p is not None and Path(p).suffix.lower() not in kinds:
+            raise ConfigError(f"{p}: expected a {' or '.join(kinds)} file")
+    if args.resolution is not None and args.resolution < 2:
+        raise ConfigError(f"--resolution must be >= 2, not {args.resolution}")
+    run = RunDir(args.run)
+    mesh_path = Path(args.mesh) if args.mesh else None
+    grid_path = Path(args.grid) if args.grid else None
+    if mesh_path is None and grid_path is None:
+        mesh_path, grid_path = run.path / "mesh.ply", run.path / "density.vti"
+    trainer = load_run(run, args.device, training_views=False)
+    field = trainer.field
+    grid = ex.sample_density(field, *ex.default_lattice(field, trainer.aabb, args.resolution))
+    voxel = float(field.voxel_size().max())
+    level = args.level
+    if level is None:
+        level = math.log(2.0) / voxel  # a segment one voxel long is half opaque
+        peak = float(grid.density.max())
+        if peak <= level:
+            print(f"{PROG}: note: density peaks at {peak:.3g}, below the default level {level:.3g} "
+                  f"(ln 2 / voxel); using half the peak (set --level to choose)", file=sys.stderr)
+            level = 0.5 * peak
+    msg = []
+    if mesh_path is not None:
+        mesh = ex.marching_cubes(grid, level)
+        ex.color_vertices(field, mesh, trainer.device)
+        mesh_path.parent.mkdir(parents=True, exist_ok=True)
+        ex.write_mesh(mesh, mesh_path)
+        msg.append(f"mesh {mesh_path} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces, level {level:.3g})")
+    if grid_path is not None:
+        occ = ex.occupancy_from_density(grid.density, trainer.eval_step_size, trainer.cfg.occupancy.threshold)
+        grid_path.parent.mkdir(parents=True, exist_ok=True)
+        ex.write_vti(grid_path, grid, {"density": grid.density, "occupancy": occ})
+        msg.append(f"grid {grid_path} ({'x'.join(map(str, grid.density.shape))})")
+    print("exported " + "; ".join(msg))
+    return 0
