@@ -108,7 +108,6 @@ class Progress:
             self.check()
 
     def stats(self) -> dict:
-        tr = self.trainer
         dt = max(time.perf_counter() - self.t0, 1e-9)
         return {"rays_per_s": self.rays / dt, "samples_per_s": self.samples.read() / dt}
 

@@ -17,12 +17,12 @@ trilinear, clamped: the lookup of kernels/trilinear.py). An optional occupancy g
 cells over the same box (uint8, 0 = empty) makes the march skip every sample whose midpoint lies in an
 empty cell, jumping straight past the cell; such samples count as tau = 0. The march stops after the
 first sample that leaves the transmittance below eps (eps = 0: never). Both rules are mirrored exactly
-by the PyTorch twin `gridnerf.twins_visibility.visibility_march_torch`.
+by the PyTorch twin `gridnerf.twins.visibility_march_torch`.
 
 params = [lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, step, eps] in the dtype of the points.
 
 `head_inputs` (below) builds the VisibilityHead's MLP input and box-exit distance in one pass; its twin is
-`gridnerf.twins_visibility.head_inputs_torch`.
+`gridnerf.twins.head_inputs_torch`.
 """
 from typing import Any
 

@@ -54,7 +54,7 @@ class DensityRelightField(nn.Module):
 
     def query_all(self, x: torch.Tensor):
         f = self.field
-        sigma, geo = f._decode_density(f.features(x), x)
+        sigma, geo = f.decode_density(f.features(x), x)
         sh0 = geo.new_full((geo.shape[0], 1), 0.28209479177387814)  # sh_encode(d, 0): a constant
         albedo = torch.sigmoid(f.color_net(torch.cat([geo, sh0], -1)))
         radiance = torch.sigmoid(self.radiance_net(geo)).reshape(-1, self.n_lights, 3)

@@ -1,7 +1,7 @@
 """Relighting a trained field: deferred shading of the expected surface with shadows from the visibility
 head (one query) or from brute-force marching of the density grid.
 
-Image model (shared with the ground truth of gridnerf/data/relightable.py):
+Image model (shared with the ground truth of gridnerf/scenes/relightable.py):
 
     C = A * (ambient + sum_lights E_l max(0, n . l) V(x + bias n, l)) [+ indirect] + (1 - alpha) * bg
 

@@ -1,5 +1,5 @@
 """Relightable training: density + albedo from images under known lights A, a visibility head distilled
-from the learned density, and evaluation under held-out lights B (gridnerf/data/relightable.py).
+from the learned density, and evaluation under held-out lights B (gridnerf/scenes/relightable.py).
 
 Image model (gridnerf/relight/shading.py): a camera ray renders, with no background, into albedo A,
 opacity alpha and depth; x = o + d depth / alpha; n = -grad sigma by central differences of the learned

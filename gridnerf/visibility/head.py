@@ -21,7 +21,7 @@ class VisibilityHead(nn.Module):
 
     The sigmoid times the box-exit distance keeps D in [0, t_exit] with a gradient everywhere (a clamp
     of a softplus would stop the gradient wherever it bites).
-    One Warp kernel (ops_visibility.head_inputs) builds the MLP input and t_exit; its column order
+    One Warp kernel (ops.head_inputs) builds the MLP input and t_exit; its column order
     [feats | fourier(w) | fourier(2 unit - 1) | probe] is what saved heads were trained on.
     forward(x [N, 3], w [N, 3] unit) -> (V [N], D [N]).
     """
@@ -84,7 +84,7 @@ class VisibilityHead(nn.Module):
 
     def inputs(self, x: torch.Tensor, w: torch.Tensor):
         """(MLP input [N, n_in], box-exit distance t_exit [N]) of points x and unit directions w [N, 3] in the
-        head's dtype, from one Warp kernel (ops_visibility.head_inputs; twin: twins_visibility.head_inputs_torch)."""
+        head's dtype, from one Warp kernel (ops.head_inputs; twin: twins.head_inputs_torch)."""
         return head_inputs(self.grid, x, w, self.aabb, self.dir_freqs, self.pos_freqs, self.probe_samples,
                            self.probe_density, self.probe_step, self.probe_voxel)
 

@@ -9,6 +9,11 @@ import torch
 from ..density_grid import density_grid, occupancy_from_density
 from ..ops import visibility_march
 
+# The occupancy rule's threshold (gridnerf/occupancy_rule.py: 1 - exp(-sigma step) > this) for the cells the
+# visibility targets march: 10x below occupancy.threshold, because a skipped cell biases every target that
+# crosses it, where the renderer's skipped cell only loses a faint sample of one pixel.
+TARGET_THRESHOLD = 1e-3
+
 
 def sample_directions(n: int, device, generator: torch.Generator | None = None, dtype=torch.float32):
     """n unit vectors uniform on the sphere [n, 3]."""
@@ -74,7 +79,7 @@ class MarchGrid:
 
     @staticmethod
     def from_field(field, resolution=None, occ_resolution: int | None = None, step: float | None = None,
-                   eps: float = 1e-4, threshold: float = 1e-3, aabb: torch.Tensor | None = None) -> "MarchGrid":
+                   eps: float = 1e-4, threshold: float = TARGET_THRESHOLD, aabb: torch.Tensor | None = None) -> "MarchGrid":
         """Bake field.density over aabb (default the field's box; a head's probe needs the head's box,
         which a fitted field (field.fit_box) no longer shares)."""
         aabb = (field.aabb if aabb is None else aabb).detach().float().clone()  # not the field's own tensor
@@ -83,11 +88,11 @@ class MarchGrid:
             voxel = float(((aabb[1] - aabb[0]) / (torch.tensor(dens.shape, device=aabb.device) - 1)).min())
             step = 0.5 * voxel
         cells = occ_resolution or max(1, (dens.shape[0] - 1) // 2)
-        return MarchGrid(dens, occupancy_from_density(dens, cells, step, threshold), aabb, step, eps)
+        return MarchGrid(dens, occupancy_from_density(dens, cells, step, threshold=threshold), aabb, step, eps)
 
     @staticmethod
     def from_density_fn(density_fn, aabb: torch.Tensor, resolution: int, step: float | None = None,
-                        eps: float = 1e-4, threshold: float = 1e-3) -> "MarchGrid":
+                        eps: float = 1e-4, threshold: float = TARGET_THRESHOLD) -> "MarchGrid":
         """The same from any density function (analytic scenes)."""
         class _F:
             pass
