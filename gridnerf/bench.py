@@ -137,10 +137,11 @@ def write_comparisons(trainer, out: Path, views: int = 2, split_name: str = "tes
     return paths
 
 
-def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress=None) -> dict:
-    """Train one run and evaluate test PSNR when its training clock reaches each budget (seconds).
-    Each point also holds the training samples/s and rays/s so far (progress.SampleCounter: summed on the
-    device each step, read at the budget points)."""
+def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress=None, with_ssim: bool = False,
+                 on_step=None) -> dict:
+    """Train one run and evaluate test PSNR (with_ssim: and SSIM) when its training clock reaches each budget
+    (seconds). Each point also holds the training samples/s and rays/s so far (progress.SampleCounter:
+    summed on the device each step, read at the budget points). on_step(trainer): after each step."""
     from .progress import SampleCounter
     from .train import Trainer
 
@@ -160,6 +161,8 @@ def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress
     def count(tr, loss):
         samples.step()
         rays[0] += tr.budget.rays if tr.budget is not None else cfg.train.batch_rays
+        if on_step is not None:
+            on_step(tr)
 
     for budget in budgets:
         remaining = budget - trainer.train_seconds
@@ -167,11 +170,14 @@ def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress
             trainer.train(steps=cfg.train.steps, max_seconds=remaining, callback=count)
         seconds = max(trainer.train_seconds, 1e-9)
         train_samples = samples.read()  # a host read, outside the training clock
-        result = trainer.evaluate("test", max_views=eval_views, with_ssim=False)
+        result = trainer.evaluate("test", max_views=eval_views, with_ssim=with_ssim)
         points.append({"budget": budget, "seconds": trainer.train_seconds, "steps": trainer.global_step,
-                       "psnr": result.psnr, "steps_per_second": trainer.global_step / seconds,
+                       "psnr": result.psnr, **({"ssim": result.ssim} if with_ssim else {}),
+                       "steps_per_second": trainer.global_step / seconds,
                        "samples_per_second": train_samples / seconds, "rays_per_second": rays[0] / seconds,
                        "samples_per_ray_eval": result.samples_per_ray,
+                       "peak_gpu_bytes": (torch.cuda.max_memory_allocated(trainer.device)
+                                          if trainer.device.type == "cuda" else None),
                        "step_graph": trainer.step_graph.summary() if trainer.step_graph else None})
         if progress:
             progress(points[-1])

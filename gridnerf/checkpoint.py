@@ -11,6 +11,7 @@ Contents (a plain dict of tensors, numbers, strings, lists and dicts):
 from __future__ import annotations
 
 import io
+import math
 import warnings
 from pathlib import Path
 
@@ -37,7 +38,7 @@ def trainer_state(trainer, train_seconds: float | None = None) -> dict:
         "format": FORMAT,
         "version": VERSION,
         "field": _to_cpu(dict(field.state_dict())),
-        "grid_resolution": [int(r) for r in field.grid.shape[:3]],
+        "grid_resolution": [int(r) for r in field.resolution],  # the lattice (a multires table is [S, F])
         "optimizer": _to_cpu(trainer.optimizer.state_dict()),
         "global_step": int(trainer.global_step),
         "train_seconds": float(trainer.train_seconds if train_seconds is None else train_seconds),
@@ -126,8 +127,9 @@ def _one_line(e: BaseException) -> str:
     return (text[:200] or type(e).__name__)
 
 
-def load_checkpoint(path: Path, map_location="cpu") -> dict:
-    """The checkpoint dict at path; anything missing, truncated, corrupt or foreign -> CheckpointError."""
+def load_checkpoint(path: Path, map_location="cpu", allow_non_finite: bool = False) -> dict:
+    """The checkpoint dict at path; anything missing, truncated, corrupt or foreign -> CheckpointError, and
+    so is one holding NaN/inf in a tensor (a diverged run) unless allow_non_finite."""
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"{path}: checkpoint not found")
@@ -159,9 +161,50 @@ def load_checkpoint(path: Path, map_location="cpu") -> dict:
     res = state["grid_resolution"]
     if not (isinstance(res, (list, tuple)) and len(res) == 3 and all(isinstance(r, int) and r >= 2 for r in res)):
         raise CheckpointError(f"{path}: bad grid_resolution {res!r}")
-    if not isinstance(state["field"], dict) or "grid" not in state["field"]:
+    if not isinstance(state["field"], dict) or not state["field"]:
+        raise CheckpointError(f"{path}: checkpoint has no field")
+    if "grid" not in state["field"] and _method_name(state) != "nerf":  # only NeRF's field has no grid
         raise CheckpointError(f"{path}: checkpoint has no field grid")
+    _check_counters(state, path)
+    bad = None if allow_non_finite else _non_finite(state)
+    if bad is not None:
+        raise CheckpointError(f"{path}: holds NaN/inf values ({bad}; a diverged run?): refused (pass "
+                              f"--allow-non-finite to load it anyway)")
     return state
+
+
+MAX_STEP = 1 << 53
+
+
+def _check_counters(state: dict, path: Path) -> None:
+    """global_step a whole number in 0..MAX_STEP, train_seconds a finite number >= 0."""
+    step, secs = state["global_step"], state["train_seconds"]
+    if isinstance(step, bool) or not isinstance(step, int) or not 0 <= step <= MAX_STEP:
+        raise CheckpointError(f"{path}: global_step {step!r} is not a step count (a whole number in 0..2^53)")
+    if isinstance(secs, bool) or not isinstance(secs, (int, float)) or not math.isfinite(secs) or secs < 0:
+        raise CheckpointError(f"{path}: train_seconds {secs!r} is not a duration (a finite number of seconds >= 0)")
+
+
+def _non_finite(obj, where: str = "") -> str | None:
+    """The dotted key of the first floating-point tensor holding NaN/inf in a checkpoint dict, else None."""
+    if torch.is_tensor(obj):
+        return (where or "tensor") if obj.is_floating_point() and not bool(torch.isfinite(obj).all()) else None
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
+    for k, v in items:
+        bad = _non_finite(v, f"{where}.{k}" if where else str(k))
+        if bad is not None:
+            return bad
+    return None
+
+
+def _method_name(state: dict) -> str:
+    """The stored config's method.name ("grid" when it names none or cannot be read)."""
+    from .configfile import tomllib
+
+    try:
+        return str(tomllib.loads(str(state["config"])).get("method", {}).get("name", "grid"))
+    except (tomllib.TOMLDecodeError, AttributeError):
+        return "grid"
 
 
 def checkpoint_config(state: dict, path: Path):
@@ -175,6 +218,25 @@ def checkpoint_config(state: dict, path: Path):
         raise CheckpointError(str(e)) from None
 
 
+def _check_grid_shape(trainer, state: dict, path) -> None:
+    """A dense grid must have the shape the config's resolution schedule gives at the checkpoint's step
+    (upsampling happens at the start of a schedule step; a fitted box keeps that resolution along its
+    longest side): an 8^3 grid under a config of 16^3 is refused."""
+    grid = state["field"].get("grid")
+    schedule = getattr(trainer, "resolution_schedule", None)
+    if grid is None or grid.dim() != 4 or not schedule:
+        return
+    res = schedule[0][1]
+    for s, r in schedule:
+        if s < state["global_step"]:
+            res = r
+    shape = tuple(grid.shape[:3])
+    fitted = bool(getattr(trainer.field, "fitted", False))
+    if (max(shape) != res) if fitted else (shape != (res,) * 3):
+        raise CheckpointError(f"{path}: holds a {'x'.join(map(str, shape))} grid, but its config's field resolution "
+                              f"at step {state['global_step']} is {res} (a checkpoint of another run?)")
+
+
 def restore_trainer(trainer, state: dict, path: Path | str = "checkpoint", rng: bool = True) -> None:
     """Load a checkpoint dict into a freshly built Trainer of the same config: field (grid resized to the
     saved resolution), optimizer state (same param order), step, time, estimator and, with rng, the RNG
@@ -182,14 +244,15 @@ def restore_trainer(trainer, state: dict, path: Path | str = "checkpoint", rng: 
     field = trainer.field
     dev = trainer.device
     try:
-        grid = state["field"]["grid"]
-        if tuple(grid.shape[:3]) != tuple(state["grid_resolution"]):
+        grid = state["field"].get("grid")  # None: a field without a grid (method.name = "nerf")
+        if grid is not None and grid.dim() == 4 and tuple(grid.shape[:3]) != tuple(state["grid_resolution"]):
             raise CheckpointError(f"{path}: grid shape {tuple(grid.shape)} does not match grid_resolution "
                                   f"{state['grid_resolution']}")
-        if tuple(grid.shape) != tuple(field.grid.shape):
+        if grid is not None and tuple(grid.shape) != tuple(field.grid.shape):
             # coarse-to-fine: the grid Parameter changes shape; replace it, then re-point the optimizer.
             field.grid = nn.Parameter(torch.empty(grid.shape, dtype=field.grid.dtype, device=dev))
         field.load_state_dict(state["field"])
+        _check_grid_shape(trainer, state, path)
         groups = trainer.optimizer.param_groups
         for g in groups:
             if g.get("name") == "grid":

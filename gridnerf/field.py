@@ -12,6 +12,15 @@ from .ops import sh_dim, sh_encode
 from .types import as_resolution
 
 
+def decoder_nets(feat_dim: int, hidden: int, geo_feat_dim: int, sh_degree: int):
+    """The decoder MLPs (built in this order): density_net features [N, feat_dim] -> [N, 1 + geo_feat_dim]
+    (raw density, geometry features), color_net [geometry, SH(d)] -> raw rgb [N, 3]."""
+    density_net = nn.Sequential(nn.Linear(feat_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1 + geo_feat_dim))
+    color_net = nn.Sequential(nn.Linear(geo_feat_dim + sh_dim(sh_degree), hidden), nn.ReLU(inplace=True),
+                              nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3))
+    return density_net, color_net
+
+
 class VoxelField(nn.Module):
     """Latent grid [X, Y, Z, F] over `aabb`, decoded into density (softplus with a shift, stable for
     any input) and view-dependent colour (MLP on geometry features + spherical harmonics of d).
@@ -35,10 +44,7 @@ class VoxelField(nn.Module):
         res = as_resolution(resolution)
         self.grid = nn.Parameter(torch.empty(*res, feat_dim).uniform_(-init_scale, init_scale))
         self._set_voxel_scale()
-        self.density_net = nn.Sequential(nn.Linear(feat_dim, hidden), nn.ReLU(inplace=True),
-                                         nn.Linear(hidden, 1 + geo_feat_dim))
-        self.color_net = nn.Sequential(nn.Linear(geo_feat_dim + sh_dim(sh_degree), hidden), nn.ReLU(inplace=True),
-                                       nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3))
+        self.density_net, self.color_net = decoder_nets(feat_dim, hidden, geo_feat_dim, sh_degree)
 
     @property
     def resolution(self) -> tuple[int, int, int]:
@@ -79,7 +85,7 @@ class VoxelField(nn.Module):
         """World points [N, 3] -> voxel coordinates [N, 3] (0 .. res-1 across the box)."""
         return (x - self.aabb[0].to(x)) * self._scale().to(x)
 
-    def _decode_density(self, feats: torch.Tensor, x: torch.Tensor):
+    def decode_density(self, feats: torch.Tensor, x: torch.Tensor):
         h = self.density_net(feats)
         # density in float32 (float64 kept) when the MLP ran at lower precision under autocast
         h0 = h[:, 0] if h.dtype == torch.float64 else h[:, 0].float()
@@ -94,12 +100,12 @@ class VoxelField(nn.Module):
         return ops.trilinear(grid, self.to_voxel(x).contiguous())
 
     def density(self, x: torch.Tensor) -> torch.Tensor:
-        return self._decode_density(self.features(x).to(self.grid.dtype), x)[0]
+        return self.decode_density(self.features(x).to(self.grid.dtype), x)[0]
 
     def decode(self, x: torch.Tensor):
         """x [N, 3] -> (sigma [N], geometry features [N, geo_feat_dim]) in the grid's dtype."""
         x = x.to(self.grid.dtype)
-        return self._decode_density(self.features(x), x)
+        return self.decode_density(self.features(x), x)
 
     def color(self, geo: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         """Geometry features [N, G] from decode() and unit view directions [N, 3] -> rgb [N, 3]."""

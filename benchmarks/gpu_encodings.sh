@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# The encodings on lego_400, on the GPU machine, after `gpu_session.sh stage1` and `stage2` (warp in
+# /tmp/site, lego_400 in /tmp/lego_400; carry .gpu/lego_c with this call for the whole 200-view test set).
+# PARTS (default "tests dense multires"):
+#   tests     the cuda kernel tests, the hash grid's and the distortion's included
+#   dense     gridnerf bench, preset lego (dense 256^3 x 16 grid)
+#   multires  gridnerf bench, preset lego_multires (hash grid), MULTIRES_SETS adds --set overrides
+#   peer      torch-ngp beside it (needs .gpu/peer carried: ../shared/tools/peer/README.md)
+# BUDGETS (default 10,20,60), EVAL_VIEWS (default 0 = all 200), RENDER_VIEWS (default 0 = all).
+# Each part has its own time limit (PART_S, default 280 s) so a cut call still returns what ran.
+set -uo pipefail
+export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
+OUT=${OUT:-/tmp/out}
+PARTS=${PARTS:-tests dense multires}
+BUDGETS=${BUDGETS:-10,20,60}
+EVAL_VIEWS=${EVAL_VIEWS:-0}
+RENDER_VIEWS=${RENDER_VIEWS:-0}
+PART_S=${PART_S:-280}
+mkdir -p "$OUT"
+if [ -d .gpu/lego_c ]; then cp -r .gpu/lego_c/. /tmp/lego_400/; fi
+rm -f /tmp/lego_400/transforms_val.json  # the carried json has no val images
+python3 -m pip install -q --no-deps --no-build-isolation --no-index --upgrade --target /tmp/site . 2>&1 | tail -2
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/card.txt"
+echo "commit $(git rev-parse --short HEAD 2>/dev/null || echo unknown)" | tee -a "$OUT/card.txt"
+for part in $PARTS; do
+  case "$part" in
+    tests)
+      timeout "$PART_S" python3 -P -m pytest -q -k cuda -p no:cacheprovider tests/test_kernels.py tests/test_render.py \
+        tests/test_march.py tests/test_occupancy.py tests/test_visibility.py tests/test_encoding.py \
+        tests/test_hashgrid.py tests/test_distortion.py tests/test_occupancy_rule.py tests/test_step_graph.py \
+        tests/test_grid_adam.py tests/test_fit_box.py 2>&1 | tee "$OUT/tests_cuda.log" | tail -6
+      ;;
+    dense|multires)
+      preset=lego; sets=()
+      if [ "$part" = multires ]; then preset=lego_multires; for s in ${MULTIRES_SETS:-}; do sets+=(--set "$s"); done; fi
+      timeout "$PART_S" python3 -P -m gridnerf bench --data /tmp/lego_400 --config "$preset" --device cuda \
+        --budgets "$BUDGETS" --eval-views "$EVAL_VIEWS" --render-views "$RENDER_VIEWS" --repeats 3 \
+        "${sets[@]}" --out "$OUT/$part" 2>&1 | tee "$OUT/bench_$part.log" | tail -4
+      python3 - "$OUT/$part/bench.json" <<'PY' || true
+import json, sys
+b = json.load(open(sys.argv[1]))
+for p in b["time_to_psnr"]["skipping"]:
+    print(f"  {p['budget']:>5}s  {p['psnr']:.2f} dB  steps {p['steps']}  {p['samples_per_second'] / 1e6:.0f} M samples/s"
+          f"  peak {(p.get('peak_gpu_bytes') or 0) / 2**30:.2f} GiB")
+a = b["accelerated"]
+print(f"  render {a['ms_per_view']:.2f} ms/view, {a['samples_per_ray']:.1f} samples/ray, {a['psnr']:.2f} dB ({a['views']} views)")
+PY
+      ;;
+    peer)
+      PEER_EVAL_AT_SECONDS=${BUDGETS} PEER_MAX_TRAIN_SECONDS=$(( ${BUDGETS##*,} + 10 )) \
+        timeout "$PART_S" bash .gpu/peer/run_peer.sh /tmp/lego_400 lego400 30000 2>&1 | tee "$OUT/peer.log" | tail -4
+      ;;
+  esac
+done

@@ -1,0 +1,77 @@
+"""Multiresolution latent grid lookup (kernels/hashgrid.py), forward and backward (atomic scatter-add)."""
+from __future__ import annotations
+
+import torch
+
+from ..kernels import hashgrid as hashgrid_kernels
+# the level layout is plain Python, shared with the twin: re-exported here for the field
+from ..twins.hashgrid import HashLevel, hashgrid_encode_torch, hashgrid_layout, level_tensor  # noqa: F401
+from .launch import alloc_output, launch, twins_enabled
+
+# (table dtype, points dtype) pairs: the points' dtype is the output's and the accumulation's
+_DTYPES = {(torch.float32, torch.float32), (torch.float64, torch.float64), (torch.float16, torch.float32)}
+
+
+class _HashgridEncode(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, table, points, levels, table_size):
+        n, n_levels = points.shape[0], levels.shape[0]
+        out = alloc_output((n, n_levels * table.shape[1]), points)
+        if n > 0 and n_levels > 0:
+            launch(hashgrid_kernels.hashgrid_forward, (n_levels, n), [table, points, levels, table_size], [out],
+                   points.device)
+        ctx.save_for_backward(points, levels)
+        ctx.table_size = table_size
+        ctx.table_shape, ctx.table_dtype = table.shape, table.dtype
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        points, levels = ctx.saved_tensors
+        grad = hashgrid_table_grad(grad_out.contiguous(), points, levels, ctx.table_size, ctx.table_shape)
+        return grad.to(ctx.table_dtype), None, None, None
+
+
+def hashgrid_table_grad(grad_out: torch.Tensor, points: torch.Tensor, levels: torch.Tensor, table_size: int,
+                        table_shape) -> torch.Tensor:
+    """The table's gradient [S, F] (grad_out's dtype: float32 accumulates a float16 table's) from the
+    gradient of an encoding [N, L F] at points [N, 3]: atomic scatter-add."""
+    grad = torch.zeros(tuple(table_shape), dtype=grad_out.dtype, device=grad_out.device)
+    if points.shape[0] > 0 and levels.shape[0] > 0:
+        launch(hashgrid_kernels.hashgrid_backward, (levels.shape[0], points.shape[0]),
+               [grad_out, points, levels, table_size], [grad], grad_out.device)
+    return grad
+
+
+def _check(table: torch.Tensor, points: torch.Tensor, levels: torch.Tensor) -> None:
+    if (table.dtype, points.dtype) not in _DTYPES:
+        raise TypeError(f"hashgrid_encode: table {table.dtype} with points {points.dtype} (float32/float32, "
+                        "float64/float64 or float16/float32)")
+    if table.dim() != 2 or points.dim() != 2 or points.shape[1] != 3:
+        raise ValueError(f"hashgrid_encode: table [S, F] and points [N, 3], not {tuple(table.shape)} and "
+                         f"{tuple(points.shape)}")
+    if levels.dtype != torch.int32 or levels.dim() != 2 or levels.shape[1] != 3:
+        raise ValueError(f"hashgrid_encode: levels must be [L, 3] int32, not {tuple(levels.shape)} {levels.dtype}")
+
+
+def hashgrid_encode(table: torch.Tensor, points: torch.Tensor, levels: torch.Tensor, table_size: int) -> torch.Tensor:
+    """Multiresolution grid encoding. table [S, F] (float32, float64, or float16 with float32 points),
+    points [N, 3] in [0, 1]^3 (clamped), levels [L, 3] int32 (twins.level_tensor of hashgrid_layout), T the
+    hashed levels' row count -> features [N, L F] (level-major) in the points' dtype.
+
+    Differentiable in the table only (points carry no gradient).
+    """
+    _check(table, points, levels)
+    if twins_enabled():
+        return hashgrid_encode_torch(table, points, levels, table_size)
+    return _HashgridEncode.apply(table.contiguous(), points.contiguous(), levels.contiguous(), int(table_size))
+
+
+def hashgrid_index(vertices: torch.Tensor, levels: torch.Tensor, level: int, table_size: int) -> torch.Tensor:
+    """Table rows [M] (int32) of integer lattice vertices [M, 3] (int32) on level `level` of `levels`."""
+    rows = alloc_output((vertices.shape[0],), vertices, dtype=torch.int32)
+    if vertices.shape[0] > 0:
+        launch(hashgrid_kernels.hashgrid_index, vertices.shape[0],
+               [vertices.to(torch.int32).contiguous(), levels.contiguous(), int(level), int(table_size)], [rows],
+               vertices.device)
+    return rows

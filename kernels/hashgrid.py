@@ -1,0 +1,112 @@
+"""Multiresolution latent grid (Instant-NGP's encoding): L levels of F features, trilinear per level.
+
+The parameters are one flat table [S, F]; level l owns rows offset_l .. offset_l + size_l. Its lattice has
+N_l + 1 vertices per axis over the unit cube. A level that fits its share of the table (hashed_l == 0)
+stores vertex (x, y, z) densely at row x + y (N+1) + z (N+1)^2; a finer one hashes it:
+(x * 1 ^ y * 2654435761 ^ z * 805459861) mod T in uint32 arithmetic. `levels` [L, 3] int32 holds
+(offset, N, hashed) per level. Points are in [0, 1]^3 (clamped into it). Both kernels launch with dim
+(L, N): neighbouring threads read the same level's table.
+"""
+from typing import Any
+
+import warp as wp
+
+from .trilinear import corner_weight
+
+# Gradients are hand-written below: skipping Warp's adjoint code halves compile time.
+wp.set_module_options({"enable_backward": False})
+
+PRIME_Y = wp.constant(wp.uint32(2654435761))
+PRIME_Z = wp.constant(wp.uint32(805459861))
+vec8i = wp.types.vector(length=8, dtype=wp.int32)
+
+
+@wp.func
+def vertex_row(x: int, y: int, z: int, offset: int, res: int, hashed: int, table_size: int):
+    """Table row of lattice vertex (x, y, z) of a level (offset, N = res, hashed)."""
+    if hashed != 0:
+        h = wp.uint32(x) ^ (wp.uint32(y) * PRIME_Y) ^ (wp.uint32(z) * PRIME_Z)
+        t = wp.uint32(table_size)
+        if (t & (t - wp.uint32(1))) == wp.uint32(0):  # a power of two: a mask, not an integer division
+            return offset + int(h & (t - wp.uint32(1)))
+        return offset + int(h % t)
+    side = res + 1
+    return offset + x + (y + z * side) * side
+
+
+@wp.func
+def unit_cell(c: Any, res: int):
+    """A unit coordinate clamped into [0, 1], scaled by res: (lower vertex, fraction) of its cell."""
+    zero = type(c)(0.0)
+    one = type(c)(1.0)
+    p = wp.min(wp.max(c, zero), one) * type(c)(float(res))
+    base = wp.min(int(wp.floor(p)), res - 1)
+    return base, p - type(c)(float(base))
+
+
+@wp.kernel
+def hashgrid_index(
+    vertices: wp.array2d(dtype=wp.int32),
+    levels: wp.array2d(dtype=wp.int32),
+    level: int,
+    table_size: int,
+    rows: wp.array(dtype=wp.int32),
+):
+    """rows[i]: the table row of integer lattice vertex vertices[i] on level `level` (tests the hashing)."""
+    i = wp.tid()
+    rows[i] = vertex_row(vertices[i, 0], vertices[i, 1], vertices[i, 2], levels[level, 0], levels[level, 1],
+                         levels[level, 2], table_size)
+
+
+@wp.kernel
+def hashgrid_forward(
+    table: wp.array2d(dtype=Any),
+    points: wp.array2d(dtype=Any),
+    levels: wp.array2d(dtype=wp.int32),
+    table_size: int,
+    out: wp.array2d(dtype=Any),
+):
+    """out[i, l F + f]: trilinear of feature f of level l at points[i]. The table may be narrower than the
+    points (float16 storage): values are read into the points' precision and accumulated there."""
+    l, i = wp.tid()
+    offset = levels[l, 0]
+    res = levels[l, 1]
+    hashed = levels[l, 2]
+    bx, fx = unit_cell(points[i, 0], res)
+    by, fy = unit_cell(points[i, 1], res)
+    bz, fz = unit_cell(points[i, 2], res)
+    rows = vec8i()
+    for corner in range(8):  # the rows once, not once a feature
+        rows[corner] = vertex_row(bx + (corner >> 2), by + ((corner >> 1) & 1), bz + (corner & 1), offset, res,
+                                  hashed, table_size)
+    n_feat = table.shape[1]
+    for f in range(n_feat):
+        acc = type(fx)(0.0)
+        for corner in range(8):
+            acc += corner_weight(corner, fx, fy, fz) * type(fx)(table[rows[corner], f])
+        out[i, l * n_feat + f] = acc
+
+
+@wp.kernel
+def hashgrid_backward(
+    grad_out: wp.array2d(dtype=Any),
+    points: wp.array2d(dtype=Any),
+    levels: wp.array2d(dtype=wp.int32),
+    table_size: int,
+    grad_table: wp.array2d(dtype=Any),
+):
+    """grad_table [S, F] (the points' dtype) must be zeroed before the launch: atomic scatter-add."""
+    l, i = wp.tid()
+    offset = levels[l, 0]
+    res = levels[l, 1]
+    hashed = levels[l, 2]
+    bx, fx = unit_cell(points[i, 0], res)
+    by, fy = unit_cell(points[i, 1], res)
+    bz, fz = unit_cell(points[i, 2], res)
+    n_feat = grad_table.shape[1]
+    for corner in range(8):
+        r = vertex_row(bx + (corner >> 2), by + ((corner >> 1) & 1), bz + (corner & 1), offset, res, hashed,
+                       table_size)
+        w = corner_weight(corner, fx, fy, fz)
+        for f in range(n_feat):
+            wp.atomic_add(grad_table, r, f, w * grad_out[i, l * n_feat + f])
