@@ -1,6 +1,7 @@
 """Lens distortion (plain torch, float32 / float64, no host sync): OpenCV's radial-tangential model and its
 equidistant fisheye model on normalised image coordinates, their inverse by vectorised Newton steps, and
-rays through pixels of distorted cameras.
+rays through pixels of distorted cameras: CameraRays (training batches) and view_rays (whole views), the one
+way a Cameras set becomes rays, pinhole or not.
 
 Normalised coordinates are OpenCV's: x = (u - cx) / fx, y = (v - cy) / fy (y down), pixel centres at +0.5
 as in gridnerf.rays. Coefficients, last axis of `coeffs` ([K] for one camera or [N, K] per ray):
@@ -10,11 +11,13 @@ as in gridnerf.rays. Coefficients, last axis of `coeffs` ([K] for one camera or 
 """
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 
 import torch
 
 from .errors import DataError
+from .rays import camera_rays, pixel_rays
 
 MODELS = ("PINHOLE", "OPENCV", "OPENCV_FISHEYE")
 NEWTON_STEPS = 8  # quadratic convergence: 4 reach float64 round-off on phone / GoPro-like lenses; 4 of margin
@@ -223,3 +226,71 @@ def coeffs_from_transforms(meta: dict) -> tuple[str, list[float]]:
         raise DataError(f"OPENCV k4 (the r^8 radial term) is not supported, got k4={get('k4')}")
     coeffs = [get("k1"), get("k2"), get("p1"), get("p2"), get("k3")]
     return ("PINHOLE", []) if model == "PINHOLE" and not any(coeffs) else ("OPENCV", coeffs)
+
+
+def _camera_key(cameras, i: int) -> tuple:
+    """Host-side parameters of camera i of a Cameras set: (fx, fy, cx, cy, model, coeffs) as plain numbers."""
+    fx, fy, cx, cy = (float(v) for v in cameras.intrinsics[i].tolist())
+    coeffs = tuple(float(c) for c in cameras.distortion_coeffs[i].tolist())
+    return fx, fy, cx, cy, cameras.distortion, coeffs
+
+
+def view_rays(cameras, i: int, device, cache: DirectionCache | None = None):
+    """All rays of camera i of a Cameras set (c2w, intrinsics, width, height, distortion, distortion_coeffs),
+    row-major -> origins, unit dirs [H*W, 3] float32 on device. Pinhole sets: exactly rays.camera_rays;
+    distorted ones: camera_directions (from `cache` when given) rotated by c2w (reads the camera's
+    parameters on the host: for evaluation, not a training step)."""
+    c2w = cameras.c2w[i].to(device)
+    if not cameras.distorted:
+        return camera_rays(c2w, cameras.intrinsics[i].to(device), cameras.width, cameras.height)
+    key = _camera_key(cameras, i)
+    get = cache.get if cache is not None else camera_directions
+    d_cam = get(cameras.width, cameras.height, *key, device=device, dtype=c2w.dtype).reshape(-1, 3)
+    return rays_from_directions(c2w[None].expand(d_cam.shape[0], 4, 4), d_cam)
+
+
+class CameraRays:
+    """Rays through pixels of one Cameras set on one device, with no host sync per call.
+
+    Pinhole sets go through rays.pixel_rays (bit-identical to it). Distorted sets solve the undistorted
+    camera-frame directions of every pixel once here, one [H, W, 3] table per distinct camera (a capture
+    with one intrinsic camera keeps one table), and a batch gathers them: no Newton steps per batch.
+    """
+
+    def __init__(self, cameras, device):
+        self.device = torch.device(device)
+        self.c2w = cameras.c2w.to(self.device)
+        self.intrinsics = cameras.intrinsics.to(self.device)
+        self.width, self.height = cameras.width, cameras.height
+        self.distorted = cameras.distorted
+        self.tables = self.table_of = None
+        if self.distorted:
+            keys = [_camera_key(cameras, i) for i in range(len(cameras))]
+            distinct = list(dict.fromkeys(keys))
+            self.tables = torch.stack([camera_directions(self.width, self.height, *k, device=self.device)
+                                       for k in distinct])  # [U, H, W, 3]
+            self.table_of = torch.tensor([distinct.index(k) for k in keys], device=self.device)  # [N]
+
+    def pixel_rays(self, img: torch.Tensor, row: torch.Tensor, col: torch.Tensor):
+        """img, row, col: [n] long indices -> origins, unit dirs [n, 3] through those pixels' centres."""
+        if not self.distorted:
+            return pixel_rays(self.c2w[img], self.intrinsics[img], col.float() + 0.5, row.float() + 0.5)
+        return rays_from_directions(self.c2w[img], self.tables[self.table_of[img], row, col])
+
+    def covering_pinhole(self):
+        """(intrinsics [N, 4], width, height) of pinhole cameras whose images cover these cameras' views (for
+        pinhole-only code such as the occupancy grid's visibility test), or None where some pixel looks
+        sideways or back (fisheye beyond 90 degrees). Pinhole sets: their own. Reads the tables (host sync)."""
+        if not self.distorted:
+            return self.intrinsics, self.width, self.height
+        d = self.tables.double()
+        if not bool((d[..., 2] < -1e-6).all()):
+            return None
+        x, y = d[..., 0] / -d[..., 2], d[..., 1] / d[..., 2]  # normalised, y down
+        lo = torch.stack([x.amin((1, 2)), y.amin((1, 2))], -1)[self.table_of]  # [N, 2]
+        hi = torch.stack([x.amax((1, 2)), y.amax((1, 2))], -1)[self.table_of]
+        f = self.intrinsics[:, :2].double()
+        lo, hi = lo - 1.0 / f, hi + 1.0 / f  # pixel centres: a pixel's margin reaches the image edges
+        size = ((hi - lo) * f).amax(0)
+        intr = torch.cat([f, -lo * f], -1).to(self.intrinsics.dtype)
+        return intr, int(math.ceil(float(size[0]))), int(math.ceil(float(size[1])))

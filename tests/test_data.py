@@ -177,10 +177,30 @@ def test_nerfstudio_scale_offset_aabb_and_lists(tmp_path):
 
 
 @pytest.mark.parametrize("key", ["k1", "p2"])
-def test_nerfstudio_distortion_rejected(tmp_path, key):
-    write_nerfstudio(tmp_path, **{key: 0.01, "k2": 0.0})
-    with pytest.raises(DataError, match="distortion") as e:
-        load_scene(str(tmp_path))
+def test_nerfstudio_opencv_distortion(tmp_path, key):
+    """OPENCV keys (camera_model implied) become the cameras' distortion, kept as they are by downscaling;
+    zero coefficients stay a pinhole."""
+    write_nerfstudio(tmp_path, **{key: 0.01, "k2": -0.002})
+    cams = load_scene(str(tmp_path)).train.cameras
+    assert cams.distortion == "OPENCV" and cams.distorted
+    want = {"k1": [0.01, -0.002, 0, 0, 0], "p2": [0, -0.002, 0, 0.01, 0]}[key]
+    torch.testing.assert_close(cams.distortion_coeffs, torch.tensor([want] * 8))
+    small = load_nerfstudio(tmp_path, downscale=2).train.cameras
+    torch.testing.assert_close(small.distortion_coeffs, cams.distortion_coeffs)
+    torch.testing.assert_close(small.intrinsics, cams.intrinsics / 2)
+    edit_json(tmp_path / "transforms.json", lambda m: m.update({key: 0.0, "k2": 0.0, "camera_model": "OPENCV"}))
+    plain = load_scene(str(tmp_path)).train.cameras
+    assert plain.distortion is None and plain.distortion_coeffs is None and not plain.distorted
+
+
+def test_nerfstudio_fisheye_and_mixed_models(tmp_path):
+    write_nerfstudio(tmp_path, camera_model="OPENCV_FISHEYE", k1=0.05, k2=-0.01, k3=0.003, k4=-0.0005)
+    cams = load_nerfstudio(tmp_path).test.cameras
+    assert cams.distortion == "OPENCV_FISHEYE"
+    torch.testing.assert_close(cams.distortion_coeffs, torch.tensor([[0.05, -0.01, 0.003, -0.0005]] * 2))
+    edit_json(tmp_path / "transforms.json", lambda m: m["frames"][2].update(camera_model="OPENCV", k4=0.0))
+    with pytest.raises(DataError, match="mixes camera models") as e:
+        load_nerfstudio(tmp_path)
     assert "transforms.json" in str(e.value) and "\n" not in str(e.value)
 
 
@@ -256,7 +276,8 @@ def test_bad_blender_input(tmp_path, case):
         assert "line 1 column" in msg
 
 
-@pytest.mark.parametrize("case", ["missing_focal", "escape", "empty_test", "bad_list", "size_mismatch", "fisheye"])
+@pytest.mark.parametrize("case", ["missing_focal", "escape", "empty_test", "bad_list", "size_mismatch",
+                                  "equirectangular", "opencv_k4", "is_fisheye", "string_k1"])
 def test_bad_nerfstudio_input(tmp_path, case):
     root = write_nerfstudio(tmp_path, n=3)
     tj = root / "transforms.json"
@@ -266,7 +287,10 @@ def test_bad_nerfstudio_input(tmp_path, case):
         "empty_test": lambda m: m.update(train_filenames=[f["file_path"] for f in m["frames"]]),
         "bad_list": lambda m: m.update(test_filenames=["images/none.png"]),
         "size_mismatch": lambda m: m.update(w=W + 2),
-        "fisheye": lambda m: m.update(camera_model="OPENCV_FISHEYE"),
+        "equirectangular": lambda m: m.update(camera_model="EQUIRECTANGULAR"),
+        "opencv_k4": lambda m: m.update(k1=0.1, k4=0.01),
+        "is_fisheye": lambda m: m.update(is_fisheye=True),
+        "string_k1": lambda m: m.update(k1="0.1"),
     }[case]
     edit_json(tj, edit)
     with pytest.raises(DataError) as e:
@@ -347,8 +371,15 @@ def test_view_dependence_and_opacity():
 
 
 def test_load_scene_builtin():
+    """A built-in name renders that scene with the loader's kwargs: the sphere opaque at the centre of
+    every view, white background at the corners, the very views of make_procedural_scene."""
     s = load_scene("sphere", resolution=8, n_train=2, n_test=1)
-    assert s.name == "sphere" and s.train.images.shape == (2, 8, 8, 3)
+    assert s.name == "sphere" and s.train.images.shape == (2, 8, 8, 3) and len(s.test) == 1
+    ref = make_procedural_scene("sphere", resolution=8, n_train=2, n_test=1)
+    for got, want in ((s.train, ref.train), (s.test, ref.test)):
+        assert torch.equal(got.images, want.images) and torch.equal(got.cameras.c2w, want.cameras.c2w)
+        assert (got.alpha[:, 3:5, 3:5] > 0.99).all() and (got.alpha[:, [0, -1]][:, :, [0, -1]] == 0).all()
+        assert (got.images[:, 0, 0] == 1).all() and (got.images[:, 3:5, 3:5] < 0.99).any()
 
 
 # ----------------------------------------------------------------------------------------------- rays

@@ -18,10 +18,16 @@ import numpy as np
 import torch
 
 from ..errors import DataError
+from ..files import UnsafeFile, check_regular, read_regular
 from .types import Cameras, SceneData, Split
 
 BLENDER_AABB = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
 IMAGE_EXTENSIONS = (".png", ".PNG", ".jpg", ".JPG", ".jpeg", ".JPEG", ".exr", ".EXR")
+JSON_LIMIT = 256 << 20  # bytes of a transforms JSON file
+IMAGE_LIMIT = 2 << 30  # bytes of an image file
+MAX_PIXELS = 1 << 27  # pixels of an image (134 M, e.g. 11585 x 11585): above, a decompression bomb is refused
+ORTHONORMAL_TOL = 1e-3  # max |R^T R - I| of a camera's rotation
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def data_error(path, message: str) -> DataError:
@@ -30,20 +36,25 @@ def data_error(path, message: str) -> DataError:
 
 
 def background_colour(background: str) -> torch.Tensor:
-    """'white' | 'black' -> [3] float32."""
-    if background not in ("white", "black"):
-        raise DataError(f"background must be 'white' or 'black', not {background!r}")
-    return torch.full((3,), 1.0 if background == "white" else 0.0)
+    """'white' | 'black' -> [3] float32; 'auto' (scene.background's default) composites over white."""
+    if background not in ("auto", "white", "black"):
+        raise DataError(f"background must be 'auto', 'white' or 'black', not {background!r}")
+    return torch.full((3,), 0.0 if background == "black" else 1.0)
 
 
 def read_json(path: Path) -> dict:
-    """A JSON object from path; missing, unreadable or malformed files raise DataError."""
+    """A JSON object from path; missing, unreadable or malformed files raise DataError, and so does anything
+    but a regular file of at most JSON_LIMIT bytes (a FIFO or /dev/zero is refused, never read)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_regular(path, JSON_LIMIT).decode("utf-8")
     except FileNotFoundError:
         raise data_error(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise data_error(path, f"cannot read ({e})") from None
+    except UnsafeFile as e:
+        raise data_error(path, f"{e} (a transforms JSON file is at most 256 MB)") from None
+    except UnicodeDecodeError:
+        raise data_error(path, "cannot read: not UTF-8 text (expected a transforms JSON file)") from None
+    except OSError as e:
+        raise data_error(path, f"cannot read ({e.strerror or e})") from None
     try:
         meta = json.loads(text)
     except json.JSONDecodeError as e:
@@ -86,19 +97,32 @@ def resolve_image(root: Path, file_path, json_path: Path, where: str) -> Path:
     for c in candidates:
         if os.path.isfile(c):
             return Path(c)
+        if os.path.exists(c) and not os.path.isdir(c):  # a FIFO, a device: refused, never opened
+            raise data_error(c, f"not a regular file ({where} of {json_path.name}): expected an image file")
     raise data_error(full, f"image not found ({where} of {json_path.name})")
 
 
 def decode_image(path: Path, where: str) -> np.ndarray:
     """[H, W, C] float32 (C = 1..4: gray, gray + alpha, RGB, RGBA) as stored: integer formats scaled to
-    [0, 1], float formats (EXR, ...) untouched. DataError with one line for an unreadable file or shape."""
+    [0, 1], float formats (EXR, ...) untouched. DataError with one line for an unreadable, empty or
+    non-regular file, one over IMAGE_LIMIT bytes or MAX_PIXELS pixels (checked from the header, before
+    decoding), or a bad shape."""
+    expected = "expected a PNG, JPEG or EXR image"
+    try:
+        if check_regular(path, IMAGE_LIMIT) == 0:
+            raise data_error(path, f"empty file (0 bytes; {where}): {expected}")
+    except UnsafeFile as e:
+        raise data_error(path, f"{e} ({where}): {expected}") from None
+    except OSError as e:
+        raise data_error(path, f"cannot read ({e.strerror or e}; {where})") from None
+    check_pixels(path, where)
     try:
         with warnings.catch_warnings():  # imageio's plugin probing warns about legacy formats
             warnings.simplefilter("ignore")
             img = iio.imread(path)
     except Exception as e:  # imageio/pillow raise many types for unreadable files
         first_sentence = re.split(r"\.\s", str(e))[0][:200]
-        raise data_error(path, f"cannot read image ({where}): {first_sentence}") from None
+        raise data_error(path, f"cannot read image ({where}; {expected}): {first_sentence}") from None
     if np.issubdtype(img.dtype, np.integer):
         img = img.astype(np.float32) / np.iinfo(img.dtype).max
     else:
@@ -108,6 +132,28 @@ def decode_image(path: Path, where: str) -> np.ndarray:
     if img.ndim != 3 or img.shape[-1] not in (1, 2, 3, 4) or img.shape[0] == 0 or img.shape[1] == 0:
         raise data_error(path, f"unsupported image shape {tuple(img.shape)} ({where})")
     return img
+
+
+def check_pixels(path: Path, where: str) -> None:
+    """Refuse an image whose header declares more than MAX_PIXELS pixels (a small file can decompress to
+    gigabytes). Formats Pillow cannot open lazily are left to the decoder."""
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - imageio without Pillow
+        return
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # DecompressionBombWarning: the limit below decides
+            with Image.open(path) as im:
+                w, h = im.size
+    except Image.DecompressionBombError as e:
+        raise data_error(path, f"refused: {' '.join(str(e).split())[:120]} ({where}; at most {MAX_PIXELS:,} "
+                               f"pixels: a decompression bomb?)") from None
+    except Exception:  # noqa: BLE001 - not a format Pillow opens: the decoder reports it
+        return
+    if w * h > MAX_PIXELS:
+        raise data_error(path, f"refused: the image declares {w}x{h} = {w * h:,} pixels, over the limit of "
+                               f"{MAX_PIXELS:,} ({where}; a decompression bomb?)")
 
 
 def read_image(path: Path, background: torch.Tensor, where: str) -> tuple[np.ndarray, np.ndarray | None]:
@@ -175,19 +221,39 @@ def parse_c2w(matrix, path: Path, where: str) -> torch.Tensor:
         raise data_error(path, f"{where}: 'transform_matrix' must be 4x4 or 3x4, got shape {m.shape}")
     if not np.isfinite(m).all():
         raise data_error(path, f"{where}: 'transform_matrix' has non-finite entries")
+    if np.abs(m).max() > FLOAT32_MAX:  # finite in float64, inf once cast to the float32 the renderer uses
+        raise data_error(path, f"{where}: 'transform_matrix' has entries beyond float32's range "
+                               f"(|x| up to {np.abs(m).max():.3g} > {FLOAT32_MAX:.3g})")
     if abs(np.linalg.det(m[:3, :3])) < 1e-6:
         raise data_error(path, f"{where}: 'transform_matrix' rotation is singular (det ~ 0)")
+    rot = m[:3, :3]
+    err = float(np.abs(rot.T @ rot - np.eye(3)).max())
+    if err > ORTHONORMAL_TOL:
+        raise data_error(path, f"{where}: 'transform_matrix' rotation is not orthonormal (max |R^T R - I| = "
+                               f"{err:.3g}, tolerance {ORTHONORMAL_TOL:g}; a scaled or sheared camera)")
     c2w = np.eye(4)
     c2w[:3] = m[:3]
     return torch.from_numpy(c2w).float()
 
 
+def check_intrinsics(intr: torch.Tensor, names: list, path: Path) -> None:
+    """[N, 4] float32 (fx, fy, cx, cy) of a split's frames: finite, focal lengths > 0; DataError naming the
+    frame's file (names[i]) otherwise, e.g. a focal length of 1e300 that became inf in float32."""
+    bad = ~torch.isfinite(intr).all(-1) | (intr[:, 0] <= 0) | (intr[:, 1] <= 0)
+    if bool(bad.any()):
+        i = int(bad.nonzero()[0, 0])
+        fx, fy, cx, cy = (float(v) for v in intr[i])
+        raise data_error(path, f"frame {names[i] if i < len(names) else i}: intrinsics fx={fx:g} fy={fy:g} cx={cx:g} "
+                               f"cy={cy:g} in float32: expected finite values with focal lengths > 0")
+
+
 def positive_number(value, key: str, path: Path, where: str = "") -> float:
     """A finite number > 0 from a JSON value, or DataError."""
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
-    if not ok:
+    if not ok or value > FLOAT32_MAX:
         prefix = f"{where}: " if where else ""
-        raise data_error(path, f"{prefix}{key!r} must be a finite positive number, not {value!r}")
+        raise data_error(path, f"{prefix}{key!r} must be a finite positive number (float32: below "
+                               f"{FLOAT32_MAX:.3g}), not {value!r}")
     return float(value)
 
 
@@ -222,7 +288,7 @@ def _load_split(root: Path, split: str, bg: torch.Tensor, downscale: int, max_im
     for i in evenly_spaced(len(frames), max_images):
         where = f"frame {i}"
         fp = require(frames[i], "file_path", path, where)
-        c2ws.append(parse_c2w(require(frames[i], "transform_matrix", path, where), path, where))
+        c2ws.append(parse_c2w(require(frames[i], "transform_matrix", path, where), path, f"{where} ({fp})"))
         img_path = resolve_image(root, fp, path, where)
         img, alpha = read_image(img_path, bg, f"{where} of {path.name}")
         first = check_size(img, img_path, first, split)
@@ -235,6 +301,7 @@ def _load_split(root: Path, split: str, bg: torch.Tensor, downscale: int, max_im
     if hd == 0 or wd == 0:
         raise data_error(first[2], f"downscale {downscale} leaves no pixels of a {w}x{h} image")
     intr = torch.tensor([focal, focal, 0.5 * w, 0.5 * h], dtype=torch.float32) / downscale
+    check_intrinsics(intr[None], names, path)
     cams = Cameras(torch.stack(c2ws), intr.repeat(len(images), 1), wd, hd)
     return Split(torch.from_numpy(np.stack(images)), cams, names, stack_alpha(alphas))
 

@@ -16,7 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import UnsafeFile, read_regular
 from .blender import data_error
+
+COLMAP_LIMIT = 4 << 30  # bytes of a COLMAP model file (cameras, images, points3D)
 
 # COLMAP model id -> (name, parameter names), as in colmap/src/colmap/sensor/models.h
 CAMERA_MODELS = {
@@ -103,9 +106,11 @@ class _Buffer:
     def __init__(self, path: Path):
         self.path, self.pos = path, 0
         try:
-            self.buf = path.read_bytes()
+            self.buf = read_regular(path, COLMAP_LIMIT)
         except FileNotFoundError:
             raise data_error(path, "file not found") from None
+        except UnsafeFile as e:
+            raise data_error(path, f"{e} (a COLMAP model file is at most 4 GB)") from None
         except OSError as e:
             raise data_error(path, f"cannot read ({e})") from None
 
@@ -145,9 +150,11 @@ class _Buffer:
 def _text_lines(path: Path) -> tuple[list[tuple[int, str]], int | None]:
     """(line number, stripped line) of every non-comment line, and the count of a '# Number of X: N' header."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_regular(path, COLMAP_LIMIT).decode("utf-8")
     except FileNotFoundError:
         raise data_error(path, "file not found") from None
+    except UnsafeFile as e:
+        raise data_error(path, f"{e} (a COLMAP model file is at most 4 GB)") from None
     except (OSError, UnicodeDecodeError) as e:
         raise data_error(path, f"cannot read ({e})") from None
     lines, declared = [], None

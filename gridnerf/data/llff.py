@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 from ..errors import DataError
-from .blender import (IMAGE_EXTENSIONS, background_colour, box_tensor, check_downscale, check_size, data_error,
+from ..files import UnsafeFile, check_regular
+from .blender import (FLOAT32_MAX, IMAGE_EXTENSIONS, JSON_LIMIT, background_colour, box_tensor, check_downscale, check_size, data_error,
                       evenly_spaced, read_image)
 from .types import Cameras, SceneData, Split
 
@@ -40,9 +41,12 @@ def read_poses_bounds(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """poses_bounds.npy -> c2w [N, 4, 4] float64 OpenGL, hwf [N, 3] (H, W, focal) and bounds [N, 2] (near, far)."""
     path = Path(path)
     try:
+        check_regular(path, JSON_LIMIT)  # np.load would wait on a FIFO, or read /dev/zero forever
         arr = np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise data_error(path, "file not found") from None
+    except UnsafeFile as e:
+        raise data_error(path, f"{e} (poses_bounds.npy is at most 256 MB)") from None
     except (OSError, ValueError) as e:
         raise data_error(path, f"not a readable .npy array ({e})") from None
     if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] == 0 or not np.issubdtype(arr.dtype, np.number):
@@ -51,6 +55,8 @@ def read_poses_bounds(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     arr = arr.astype(np.float64)
     if not np.isfinite(arr).all():
         raise data_error(path, "has non-finite entries")
+    if np.abs(arr).max() > FLOAT32_MAX:
+        raise data_error(path, f"has entries beyond float32's range (|x| up to {np.abs(arr).max():.3g})")
     poses, bounds = arr[:, :15].reshape(-1, 3, 5), arr[:, 15:]
     c2w = np.tile(np.eye(4), (len(arr), 1, 1))
     c2w[:, :3, 0], c2w[:, :3, 1] = poses[:, :, 1], -poses[:, :, 0]  # [down, right] -> [right, up]

@@ -12,7 +12,11 @@ Conventions chosen here:
 - Intrinsics fl_x, fl_y, cx, cy, w, h are read per frame, falling back to the top level; fl_x may come
   from camera_angle_x (fl_y from camera_angle_y, else fl_y = fl_x); cx, cy default to the image centre;
   w, h default to the image size and must match it when given.
-- Lens distortion (k1, k2, k3, k4, p1, p2 non-zero) and fisheye / equirectangular models are refused.
+- Lens distortion: camera_model OPENCV (k1, k2, p1, p2, k3; the default when only the keys are there) and
+  OPENCV_FISHEYE (k1..k4) become Cameras.distortion / distortion_coeffs (gridnerf.distortion's order), kept
+  as they are by downscaling (they act on normalised coordinates); PINHOLE frames join an OPENCV split with
+  zero coefficients. Other models (FISHEYE, EQUIRECTANGULAR, is_fisheye), OPENCV's k4 and a split mixing
+  OPENCV with OPENCV_FISHEYE are refused.
 - Splits: train_filenames / test_filenames (and val_filenames) when present; otherwise frames sorted by
   file_path go every 8th (index 0, 8, ...) to test, the rest to train (the nerfstudio / mip-NeRF rule).
 """
@@ -25,16 +29,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..distortion import coeffs_from_transforms
 from ..errors import DataError
-from .blender import (area_downscale, background_colour, box_tensor, check_downscale, check_size, data_error,
-                      evenly_spaced, frames_of, parse_c2w, positive_number, read_image, read_json, require,
+from .blender import (area_downscale, background_colour, box_tensor, check_downscale, check_intrinsics, check_size,
+                      data_error, evenly_spaced, frames_of, parse_c2w, positive_number, read_image, read_json, require,
                       resolve_image, stack_alpha, train_alpha)
 from .types import Cameras, SceneData, Split
 
 NGP_SCALE = 0.33
 NGP_OFFSET = (0.5, 0.5, 0.5)
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
-UNSUPPORTED_MODELS = ("OPENCV_FISHEYE", "FISHEYE", "EQUIRECTANGULAR")
 
 
 def _number(value, key: str, path: Path, where: str) -> float:
@@ -43,17 +47,36 @@ def _number(value, key: str, path: Path, where: str) -> float:
     return float(value)
 
 
-def _check_lens(frame: dict, meta: dict, path: Path, where: str):
-    """Refuse distorted or non-pinhole cameras with one clear line."""
+def _lens(frame: dict, meta: dict, path: Path, where: str) -> tuple[str, list[float]]:
+    """(model, coeffs) of a frame (its keys over the top level's): PINHOLE with [], OPENCV with 5 or
+    OPENCV_FISHEYE with 4 coefficients; anything else is one DataError line."""
+    lens = {k: frame.get(k, meta.get(k)) for k in DISTORTION_KEYS + ("camera_model",)}
+    lens = {k: v for k, v in lens.items() if v is not None}
     for key in DISTORTION_KEYS:
-        value = frame.get(key, meta.get(key, 0.0))
-        if _number(value, key, path, where) != 0.0:
-            raise data_error(path, f"{where}: lens distortion ({key}={value}) is not supported; undistort the "
-                                   "images first (e.g. colmap image_undistorter) and set k1, k2, p1, p2 to 0")
-    model = frame.get("camera_model", meta.get("camera_model", "PINHOLE"))
-    if model in UNSUPPORTED_MODELS or frame.get("is_fisheye", meta.get("is_fisheye", False)):
-        raise data_error(path, f"{where}: camera model {model!r} (fisheye/equirectangular) is not supported; "
-                               "only undistorted pinhole images are")
+        if key in lens:
+            _number(lens[key], key, path, where)
+    if frame.get("is_fisheye", meta.get("is_fisheye", False)) and lens.get("camera_model") != "OPENCV_FISHEYE":
+        raise data_error(path, f"{where}: is_fisheye cameras are supported only as camera_model OPENCV_FISHEYE "
+                               "(k1..k4)")
+    if not any(lens.get(k, 0.0) for k in DISTORTION_KEYS):
+        lens.setdefault("camera_model", "PINHOLE")  # no coefficients and no model: a pinhole
+    try:
+        model, coeffs = coeffs_from_transforms(lens)
+    except DataError as e:
+        raise data_error(path, f"{where}: {e}; undistort the images first (e.g. colmap image_undistorter)") from None
+    return ("PINHOLE", []) if model == "OPENCV" and not any(coeffs) else (model, coeffs)
+
+
+def _split_lens(lenses: list[tuple[str, list[float]]], path: Path, split: str):
+    """(model or None, coeffs [N, K] float32 or None) of a split from its frames' (model, coeffs)."""
+    models = {m for m, _ in lenses}
+    if models == {"PINHOLE"}:
+        return None, None
+    if models not in ({"OPENCV"}, {"OPENCV", "PINHOLE"}, {"OPENCV_FISHEYE"}):
+        raise data_error(path, f"split {split!r} mixes camera models {sorted(models)}; one distortion model a "
+                               "split is supported (PINHOLE frames may join OPENCV ones)")
+    model = "OPENCV_FISHEYE" if "OPENCV_FISHEYE" in models else "OPENCV"
+    return model, torch.tensor([c if m != "PINHOLE" else [0.0] * 5 for m, c in lenses], dtype=torch.float32)
 
 
 def _intrinsics(frame: dict, meta: dict, width: int, height: int, path: Path, img: Path, where: str):
@@ -118,20 +141,32 @@ def _split_indices(meta: dict, keys: list[str], root: Path, path: Path, test_eve
     return out
 
 
-def load_nerfstudio(source, *, background: str = "white", downscale: int = 1, max_images: int | None = None,
-                    aabb=None, test_every: int = 8) -> SceneData:
+def load_nerfstudio(source, *, root=None, origin=None, background: str = "white", downscale: int = 1,
+                    max_images: int | None = None, aabb=None, test_every: int = 8) -> SceneData:
     """Load an instant-ngp / nerfstudio capture (see the module docstring for the conventions).
 
-    source: the dataset folder (holding transforms.json) or the json file itself; image paths are
-    relative to the json's folder. downscale: integer area-filter factor; max_images: evenly spaced
-    frames kept per split; aabb: [2, 3] override of the box. Images [N, H, W, 3] float32.
+    source: the dataset folder (holding transforms.json), the json file itself, or a transforms dict already
+    in memory (e.g. gridnerf.data.colmap.colmap_to_transforms'), whose image paths are relative to `root`
+    (required with a dict; else the json's folder) and whose errors name `origin` (default root).
+    downscale: integer area-filter factor; max_images: evenly spaced frames kept per split; aabb: [2, 3]
+    override of the box. Images [N, H, W, 3] float32.
     """
-    source = Path(source)
-    path = source / "transforms.json" if source.is_dir() else source
-    if not source.exists():
-        raise data_error(source, "dataset folder not found")
-    root = path.parent
-    meta = read_json(path)
+    if isinstance(source, dict):
+        if root is None:
+            raise DataError("load_nerfstudio: a transforms dict needs root, the folder its file paths start from")
+        root, meta = Path(root), source
+        path = Path(origin) if origin is not None else root
+        if not root.is_dir():
+            raise data_error(root, "dataset folder not found")
+        if not isinstance(meta.get("frames"), list):
+            raise data_error(path, "transforms have no 'frames' list")
+    else:
+        source = Path(source)
+        path = source / "transforms.json" if source.is_dir() else source
+        if not source.exists():
+            raise data_error(source, "dataset folder not found")
+        root = path.parent
+        meta = read_json(path)
     bg = background_colour(background)
     downscale = check_downscale(downscale)
     if isinstance(test_every, bool) or not isinstance(test_every, int) or test_every < 2:
@@ -149,11 +184,11 @@ def load_nerfstudio(source, *, background: str = "white", downscale: int = 1, ma
         if not idx:
             raise data_error(path, f"split {split!r} is empty")
         idx = [idx[j] for j in evenly_spaced(len(idx), max_images)]
-        images, alphas, c2ws, intr, first = [], [], [], [], None
+        images, alphas, c2ws, intr, lenses, first = [], [], [], [], [], None
         for i in idx:
             f, at = frames[i], where[i]
-            _check_lens(f, meta, path, at)
-            c2w = parse_c2w(require(f, "transform_matrix", path, at), path, at)
+            lenses.append(_lens(f, meta, path, at))
+            c2w = parse_c2w(require(f, "transform_matrix", path, at), path, f"{at} ({f['file_path']})")
             if transform is not None:
                 c2w[:3, 3] = c2w[:3, 3] * transform[0] + transform[1]
             img_path = resolve_image(root, f["file_path"], path, at)
@@ -165,8 +200,10 @@ def load_nerfstudio(source, *, background: str = "white", downscale: int = 1, ma
             c2ws.append(c2w)
         if images[0].shape[0] == 0 or images[0].shape[1] == 0:
             raise data_error(first[2], f"downscale {downscale} leaves no pixels of a {first[0]}x{first[1]} image")
+        model, coeffs = _split_lens(lenses, path, split)
+        check_intrinsics(torch.tensor(intr, dtype=torch.float32) / downscale, [keys[i] for i in idx], path)
         cams = Cameras(torch.stack(c2ws), torch.tensor(intr, dtype=torch.float32) / downscale,
-                       images[0].shape[1], images[0].shape[0])
+                       images[0].shape[1], images[0].shape[0], model, coeffs)
         return Split(torch.from_numpy(np.stack(images)), cams, [keys[i] for i in idx], stack_alpha(alphas))
 
     splits = _split_indices(meta, keys, root, path, test_every)

@@ -8,19 +8,29 @@ import torch
 
 @dataclass
 class Cameras:
-    """A set of pinhole cameras of one image size.
+    """A set of cameras of one image size, pinhole unless a lens distortion model is given.
 
     c2w: [N, 4, 4] float32 camera-to-world, OpenGL convention (camera looks down -Z, +Y up).
     intrinsics: [N, 4] float32 (fx, fy, cx, cy) in pixels.
+    distortion: None (pinhole) or a gridnerf.distortion model, "OPENCV" | "OPENCV_FISHEYE", shared by the set;
+    distortion_coeffs: [N, K] float32 in that model's order (OPENCV k1, k2, p1, p2, k3; fisheye k1..k4),
+    on normalised image coordinates (unchanged by downscaling).
     """
 
     c2w: torch.Tensor
     intrinsics: torch.Tensor
     width: int
     height: int
+    distortion: str | None = None
+    distortion_coeffs: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.c2w.shape[0]
+
+    @property
+    def distorted(self) -> bool:
+        """Whether rays must go through the distortion model (gridnerf.distortion.CameraRays)."""
+        return self.distortion not in (None, "PINHOLE")
 
 
 @dataclass
