@@ -15,3 +15,11 @@ class ConfigError(GridNerfError):
 
 class CheckpointError(GridNerfError):
     """A missing, truncated, corrupt or foreign checkpoint."""
+
+
+class DivergedError(GridNerfError):
+    """Training produced non-finite values (NaN/inf) it cannot recover from; `step` is where it began."""
+
+    def __init__(self, message: str, step: int):
+        super().__init__(message)
+        self.step = step

@@ -5,9 +5,15 @@ Scheme: the caller validates everything (config, data, device) first and only th
 in the same folder + rename). A folder that already holds a run is never reused for a new run: with
 --resume it must hold the same run (the keys in RUN_CONTROL_KEYS may differ), without --resume it is
 refused. A folder that is not empty and holds no run is refused as well.
+
+One writer at a time: a command that writes into RUN (train, distill) holds RUN/.lock, one that writes
+into RUN/renders (render, relight) holds RUN/renders/.lock (files.DirLock, for the life of the command);
+a second writer is refused with the holder's pid. Folders a command made for its lock are removed again
+when it fails to get it.
 """
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import time
@@ -15,7 +21,7 @@ from pathlib import Path
 
 from .config import Config
 from .configfile import config_diff, read_config, save_config
-from .files import atomic_write_bytes
+from .files import LOCK_NAME, DirLock, LockHeld, atomic_write_bytes
 from .errors import ConfigError, GridNerfError
 
 CONFIG = "config.toml"
@@ -27,8 +33,8 @@ RENDERS = "renders"
 # Keys that steer a run without changing what it is: a resumed run may change them (how a step or a render
 # executes: a CUDA graph, the rendering MLPs' precision, rendering rounds, as the chunk and the device).
 RUN_CONTROL_KEYS = ("train.steps", "train.max_seconds", "train.device", "train.log_every", "train.eval_every",
-                    "train.checkpoint_every", "render.chunk", "render.mlp_dtype", "render.round_samples",
-                    "train.cuda_graph")
+                    "train.checkpoint_every", "render.chunk", "render.chunk_samples", "render.mlp_dtype",
+                    "render.round_samples", "train.cuda_graph")
 
 
 class RunDir:
@@ -85,7 +91,7 @@ class RunDir:
         p = self.path
         if p.exists() and not p.is_dir():
             raise GridNerfError(f"{p}: exists and is not a directory; choose another --out")
-        if not p.exists() or not any(p.iterdir()):
+        if not p.exists() or not any(c.name != LOCK_NAME for c in p.iterdir()):
             return "new"
         if not self.holds_run():
             raise GridNerfError(f"{p}: not empty and not a gridnerf run (no {CONFIG}); choose another --out")
@@ -102,6 +108,16 @@ class RunDir:
         return "resume" if self.has_checkpoint() else "new"
 
     # ------------------------------------------------------------------ writing
+
+    def lock(self) -> DirLock:
+        """Take RUN's write lock (the folder and its parents are made first when missing, and removed
+        again if the lock cannot be had). GridNerfError 'RUN is being written by pid N (started ...)'
+        when a live process holds it; the returned lock's `stale` is set when a dead one's was taken over."""
+        return _lock_folder(self.path)
+
+    def lock_renders(self) -> DirLock:
+        """Take RUN/renders' write lock (render, relight), as lock() does for RUN."""
+        return _lock_folder(self.renders)
 
     def create(self, cfg: Config) -> "RunDir":
         """Make the folder (parents too) and write the resolved config. Call after all validation."""
@@ -122,6 +138,17 @@ class RunDir:
         atomic_write_bytes(path, (json.dumps(_finite(data), indent=2) + "\n").encode("utf-8"))
         return path
 
+    def mark_diverged(self, step: int, cause: str, checkpoint_step: int | None) -> Path:
+        """RUN/metrics.json with `diverged` set (its earlier content kept: it describes the checkpoint
+        that was kept, if any): {"diverged": {"step", "cause", "checkpoint_step"}}."""
+        try:
+            old = self.read_metrics() if self.metrics_path.is_file() else {}
+        except GridNerfError:
+            old = {}
+        old = old if isinstance(old, dict) else {}
+        old["diverged"] = {"step": int(step), "cause": cause, "checkpoint_step": checkpoint_step}
+        return self.write_json(METRICS, old)
+
     def read_metrics(self) -> dict:
         try:
             return json.loads(self.metrics_path.read_text(encoding="utf-8"))
@@ -129,6 +156,22 @@ class RunDir:
             raise GridNerfError(f"{self.metrics_path}: not found") from None
         except (OSError, json.JSONDecodeError) as e:
             raise GridNerfError(f"{self.metrics_path}: unreadable ({e})") from None
+
+
+def _lock_folder(folder: Path) -> DirLock:
+    made = list(itertools.takewhile(lambda p: not p.exists(), [folder, *folder.parents]))
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        return DirLock(folder).acquire()
+    except (LockHeld, OSError) as e:
+        for p in made:  # only what this call made, innermost first; never a folder that was there
+            try:
+                p.rmdir()
+            except OSError:
+                break
+        if isinstance(e, LockHeld):
+            raise GridNerfError(str(e)) from None
+        raise OSError(e.errno, e.strerror, str(folder)) from None  # names the folder, not its lock file
 
 
 def _finite(obj):

@@ -9,6 +9,7 @@ import signal
 import sys
 import tempfile
 import time
+from multiprocessing import util as mp_util
 from pathlib import Path
 
 import torch
@@ -68,6 +69,9 @@ def _ranked(r: int, nproc: int, port: int, fn, args) -> None:
     set_rank_env(r, nproc, port)
     rc = fn(r, nproc, *args)
     shutdown()
+    # os._exit skips atexit, where multiprocessing unlinks the named semaphores this rank made (tqdm's
+    # write lock): run those finalizers here, or the resource tracker reports them leaked at shutdown.
+    mp_util._run_finalizers(0)
     sys.stdout.flush()
     sys.stderr.flush()
     # Leave without interpreter teardown: c10d's static destructors sometimes abort a finished worker

@@ -8,8 +8,8 @@ non-finite guards of the Trainer.
   `--stress-long`: 10000 steps.
 - Guard: a NaN put into a parameter makes that step's loss non-finite; the update is skipped on device
   (parameters and Adam state unchanged), Progress logs the first skipped step once with its number, and a
-  persistent non-finite loss stops `gridnerf train` with exit 2, the 'training diverged' one-liner and the
-  last periodic checkpoint intact, finite and loadable by `gridnerf eval`.
+  persistent non-finite loss (10 steps in a row) stops `gridnerf train` with exit 2, the 'training diverged'
+  one-liner and the last periodic checkpoint of a finite step intact, finite and loadable by `gridnerf eval`.
 """
 from __future__ import annotations
 
@@ -149,8 +149,9 @@ def test_nan_parameter_skips_the_step_and_is_logged_once():
 
 def test_persistent_non_finite_loss_stops_the_run(tmp_path, monkeypatch):
     """From step 50 every target colour is NaN (a data-side fault: parameters stay finite). The run must
-    stop at the first log interval with more than 100 skipped steps (step 160, log_every 20), exit 2 with
-    one line, write no final checkpoint over the periodic one (step 150), and that one must load."""
+    stop at the first health check (log or checkpoint point) after 10 skipped steps in a row (step 60, a
+    checkpoint point: checkpoint_every 30), exit 2 with one line naming step 50, write no checkpoint over
+    the last finite one (step 30), mark metrics.json diverged, and the kept checkpoint must load."""
     start = 50
     orig = Trainer.sample_batch
 
@@ -168,16 +169,17 @@ def test_persistent_non_finite_loss_stops_the_run(tmp_path, monkeypatch):
     assert "Traceback" not in err
     errors = [ln for ln in err.splitlines() if ln.startswith("gridnerf: error:")]
     assert len(errors) == 1, err
-    assert "training diverged" in errors[0] and f"first at step {start}" in errors[0]
-    assert "last checkpoint is intact" in errors[0]
-    assert not (run / "metrics.json").exists()
+    assert f"training diverged at step {start}:" in errors[0] and "10 steps in a row" in errors[0]
+    assert f"the last finite checkpoint {run / 'checkpoint.pt'} (step 30) is kept" in errors[0]
+    import json
+
+    assert json.loads((run / "metrics.json").read_text())["diverged"]["checkpoint_step"] == 30
     log = (run / "train.log").read_text()
-    skipped = [ln for ln in log.splitlines() if "non-finite" in ln]
-    assert len(skipped) == 1 and f"step {start}: " in skipped[0], log
+    assert f"diverged: training diverged at step {start}" in log, log
     state = load_checkpoint(run / "checkpoint.pt")
-    assert state["global_step"] == 150
+    assert state["global_step"] == 30
     assert all_finite(state["field"].values())
     monkeypatch.undo()
     rc, out, err = gridnerf("eval", run, "--max-views", 1)
     assert rc == 0, err
-    assert "(step 150)" in out
+    assert "(step 30)" in out
