@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	# The CPU build of torch on these machines; an unpinned torch would pull a multi-GB CUDA build.
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test,viz]'
+	$(PY) -m pip install -q -e '.[test,viz,viewer]'
 	touch $(STAMP)
 
 install: $(STAMP)
