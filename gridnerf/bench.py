@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 
 from .distortion import view_rays
+from .files import atomic_write, atomic_write_bytes
 from .metrics import psnr
 from .reference import render_rays_dense
 
@@ -122,18 +123,15 @@ def time_render(trainer, split_name: str = "test", mode: str = "accelerated", ma
 @torch.no_grad()
 def write_comparisons(trainer, out: Path, views: int = 2, split_name: str = "test") -> list[Path]:
     """out/compare_NNN.png for the first `views` views: ground truth | accelerated render | 4x absolute
-    error, side by side ([H, 3W, 3] 8-bit), to see what the PSNR misses (blur, floaters, colour)."""
-    import imageio.v3 as iio
+    error, side by side and labelled (gridnerf.images.comparison), to see what the PSNR misses (blur,
+    floaters, colour)."""
+    from .images import comparison, write_png
 
     split = getattr(trainer.scene, split_name)
     paths = []
     for i in range(min(views, len(split))):
         img, _ = trainer.render_view(split, i)
-        gt = split.images[i].to(img.device)
-        row = torch.cat([gt, img.clamp(0, 1), (4 * (img - gt).abs()).clamp(0, 1)], 1)
-        path = out / f"compare_{i:03d}.png"
-        iio.imwrite(path, (row * 255 + 0.5).to(torch.uint8).cpu().numpy())
-        paths.append(path)
+        paths.append(write_png(out / f"compare_{i:03d}.png", comparison(split.images[i], img)))
     return paths
 
 
@@ -192,20 +190,27 @@ def plot(bench: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for name, curve in bench.get("time_to_psnr", {}).items():
-        axes[0].plot([p["seconds"] for p in curve], [p["psnr"] for p in curve], "o-", label=name)
-    axes[0].set(xlabel="training seconds", ylabel="test PSNR (dB)", title="time to PSNR")
-    for name in ("dense", "accelerated"):
-        if name in bench:
-            axes[1].plot(bench[name]["seconds"], bench[name]["psnr"], "o", markersize=9, label=name)
-    axes[1].set(xscale="log", xlabel="render seconds (test views)", ylabel="PSNR (dB)", title="render")
-    for ax in axes:
+    curves = {k: v for k, v in bench.get("time_to_psnr", {}).items() if v}
+    renders = [name for name in ("dense", "accelerated") if name in bench]
+    panels = (["time"] if curves else []) + (["render"] if renders else [])  # only the panels with data
+    if not panels:
+        return
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
+    axes = dict(zip(panels, axes[0]))
+    if "time" in axes:
+        for name, curve in curves.items():
+            axes["time"].plot([p["seconds"] for p in curve], [p["psnr"] for p in curve], "o-", label=name)
+        axes["time"].set(xlabel="training seconds", ylabel="test PSNR (dB)", title="time to PSNR")
+    if "render" in axes:
+        for name in renders:
+            axes["render"].plot(bench[name]["seconds"], bench[name]["psnr"], "o", markersize=9, label=name)
+        axes["render"].set(xscale="log", xlabel="render seconds (test views)", ylabel="PSNR (dB)", title="render")
+    for ax in axes.values():
         ax.grid(alpha=0.3)
         ax.legend()
     fig.suptitle(f"gridnerf bench — {bench.get('card', '')}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_write(Path(path), lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
 
 
@@ -229,7 +234,7 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
     bench = {"date": time.strftime("%Y-%m-%d %H:%M"), "scene": scene.name}
 
     def save():
-        (out / "bench.json").write_text(json.dumps(bench, indent=2))
+        atomic_write_bytes(out / "bench.json", (json.dumps(bench, indent=2) + "\n").encode("utf-8"))
 
     pending = []  # variants trained after the renders: a run cut off by a time limit keeps those first
     if trainer is None:

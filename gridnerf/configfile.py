@@ -1,10 +1,10 @@
 """TOML presets <-> typed Config: parent chains, `--set section.key=value` overrides, range checks.
 
 A preset is a TOML file with one table a Config section ([scene], [field], [render], [occupancy],
-[train]) and an optional top-level `parent = "name-or-path"`: the parent is loaded first (a bare name
-is looked up like any preset, a relative path is taken from the child's folder) and the child's keys
-override it, key by key. Every key is checked against the dataclass field types; an unknown key is a
-ConfigError that names the key and the closest valid one.
+[train], [visibility], [method]) and an optional top-level `parent = "name-or-path"`: the parent is
+loaded first (a bare name is looked up like any preset, a relative path is taken from the child's folder)
+and the child's keys override it, key by key. Every key is checked against the dataclass field types;
+an unknown key is a ConfigError that names the key and the closest valid one.
 
 Presets are found by path, or by bare name (`tiny`, `tiny.toml`) in, in order: ./configs,
 the package's bundled `gridnerf/configs`, and the source tree's `configs/` (editable installs).
@@ -79,9 +79,16 @@ def find_preset(spec: str | Path, base: Path | None = None) -> Path:
     raise ConfigError(f"{spec_s}: config file or preset not found{hint}")
 
 
+TOML_LIMIT = 16 << 20  # bytes of a config file
+
+
 def _read_toml(path: Path) -> dict:
+    from .files import UnsafeFile, read_regular
+
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_regular(path, TOML_LIMIT).decode("utf-8")
+    except UnsafeFile as e:
+        raise ConfigError(f"{path}: {e} (a config file is at most 16 MB)") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path}: cannot read ({e.strerror if isinstance(e, OSError) else e})") from None
     try:
@@ -141,8 +148,9 @@ def valid_keys() -> list[str]:
 
 
 def _closest(key: str, choices: list[str]) -> str:
-    close = difflib.get_close_matches(key, choices, n=1, cutoff=0.0)
-    return f" (did you mean '{close[0]}'?)" if close else ""
+    """A 'did you mean' for a near miss only (difflib's 0.6 similarity); else where every key is listed."""
+    close = difflib.get_close_matches(key, choices, n=1)
+    return f" (did you mean '{close[0]}'?)" if close else " (`gridnerf config --list` shows every key)"
 
 
 def _unknown(where: str, key: str, choices: list[str]) -> ConfigError:
@@ -365,9 +373,10 @@ def _unit_open_closed(v):
 # (check, what the value must be). Keys absent from the dataclasses are skipped, so sections may grow.
 RULES: dict[str, tuple] = {
     "scene.source": (lambda v: bool(v.strip()), "set (pass --data PATH or --scene NAME)"),
-    "scene.background": (lambda v: v in ("white", "black"), "'white' or 'black'"),
+    "scene.background": (lambda v: v in ("auto", "white", "black"), "'auto', 'white' or 'black'"),
     "scene.downscale": (_ge1, ">= 1"),
     "scene.resolution": (_ge2, ">= 2"),
+    "scene.test_resolution": (lambda v: v == 0 or v >= 2, "0 (= scene.resolution) or >= 2"),
     "scene.n_train": (_ge1, ">= 1"),
     "scene.n_test": (_ge1, ">= 1"),
     "scene.max_images": (_ge0, ">= 0 (0 = all)"),
@@ -380,10 +389,19 @@ RULES: dict[str, tuple] = {
     "field.geo_feat_dim": (_ge1, ">= 1"),
     "field.sh_degree": (lambda v: 0 <= v <= 3, "in 0..3"),
     "field.init_scale": (_gt0, "> 0"),
+    "field.encoding": (lambda v: v in ("dense", "multires"), "'dense' or 'multires'"),
+    "field.levels": (lambda v: 1 <= v <= 64, "in 1..64"),
+    "field.features_per_level": (lambda v: 1 <= v <= 64, "in 1..64"),
+    "field.log2_table_size": (lambda v: 3 <= v <= 26, "in 3..26 (8 .. 2^26 rows a level)"),
+    "field.base_resolution": (_ge1, ">= 1"),
+    "field.max_resolution": (lambda v: 1 <= v <= 1 << 20, "in 1..2^20"),
+    "field.multires_init_scale": (_gt0, "> 0"),
+    "field.fused_mlp": (lambda v: v in ("off", "float32", "float16"), "'off', 'float32' or 'float16'"),
     "render.step_divisions": (_ge1, ">= 1"),
     "render.train_step_divisions": (_ge0, ">= 0 (0 = same as step_divisions)"),
     "render.early_stop_eps": (lambda v: 0 <= v < 1, "in [0, 1)"),
     "render.chunk": (_ge1, ">= 1"),
+    "render.chunk_samples": (_ge1, ">= 1"),
     "render.round_samples": (lambda v: 0 <= v <= 1 << 20, "in 0 .. 2^20 (0 = one pass)"),
     "render.mlp_dtype": (lambda v: v in MLP_DTYPE_NAMES, " or ".join(MLP_DTYPE_NAMES)),
     "train.grid_adam": (lambda v: v in ("dense", "masked"), "dense or masked"),
@@ -393,7 +411,7 @@ RULES: dict[str, tuple] = {
     "occupancy.warmup_steps": (_ge0, ">= 0"),
     "occupancy.tighten_step": (_ge0, ">= 0"),
     "occupancy.decay": (_unit_open_closed, "in (0, 1]"),
-    "occupancy.threshold": (_ge0, ">= 0"),
+    "occupancy.threshold": (lambda v: 0 <= v < 1, "in [0, 1) (an opacity of one marching step)"),
     "occupancy.max_samples": (_ge1, ">= 1"),
     "train.steps": (_gt0, "> 0"),
     "train.max_seconds": (_ge0, ">= 0 (0 = no limit)"),
@@ -408,8 +426,33 @@ RULES: dict[str, tuple] = {
     "train.eval_every": (_ge0, ">= 0 (0 = only at the end)"),
     "train.log_every": (_ge1, ">= 1"),
     "train.checkpoint_every": (_ge0, ">= 0 (0 = only at the end)"),
+    "visibility.weight": (_ge0, ">= 0"),
+    "visibility.warmup_steps": (_ge0, ">= 0"),
+    "visibility.every": (_ge1, ">= 1 (1 = a distillation step every field step)"),
+    "visibility.resolution": (_ge2, ">= 2"),
+    "visibility.feat_dim": (_ge1, ">= 1"),
+    "visibility.hidden": (_ge1, ">= 1"),
+    "visibility.layers": (_ge0, ">= 0 (0 = a linear head)"),
+    "visibility.dir_freqs": (_ge0, ">= 0"),
+    "visibility.pos_freqs": (_ge0, ">= 0"),
     "visibility.probe_samples": (_ge0, ">= 0 (0 = no near-field probe)"),
     "visibility.probe_spacing": (_gt0, "> 0"),
+    "visibility.lr": (_gt0, "> 0"),
+    "visibility.lr_grid": (_gt0, "> 0"),
+    "visibility.batch": (_ge1, ">= 1"),
+    "visibility.uniform_fraction": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+    "visibility.grid_resolution": (lambda v: v == 0 or v >= 2, "0 (the field's resolution) or >= 2"),
+    "visibility.refresh_every": (_ge0, ">= 0 (0 = never)"),
+    "method.name": (lambda v: v in ("grid", "nerf"), "'grid' or 'nerf'"),
+    "method.pos_freqs": (lambda v: 0 <= v <= 24, "in 0..24"),
+    "method.dir_freqs": (lambda v: 0 <= v <= 24, "in 0..24"),
+    "method.depth": (_ge1, ">= 1"),
+    "method.width": (_ge1, ">= 1"),
+    "method.skip": (_ge0, ">= 0 (0 = no skip connection)"),
+    "method.color_width": (_ge1, ">= 1"),
+    "method.coarse_samples": (_ge1, ">= 1"),
+    "method.fine_samples": (_ge1, ">= 1"),
+    "method.train_dtype": (lambda v: v in ("bfloat16", "float32"), "'bfloat16' or 'float32'"),
 }
 
 
@@ -430,6 +473,31 @@ def validate(cfg: Config, where: str = "") -> None:
     if fc.fit_box and not (cfg.occupancy.enabled and cfg.occupancy.tighten_box):
         raise ConfigError(f"{prefix}'field.fit_box' needs 'occupancy.enabled' and 'occupancy.tighten_box' "
                           "(the grid moves onto the tightened occupancy box)")
+    if fc.encoding == "multires":
+        if fc.max_resolution < fc.base_resolution:
+            raise ConfigError(f"{prefix}'field.max_resolution' ({fc.max_resolution}) must not be below "
+                              f"'field.base_resolution' ({fc.base_resolution})")
+        if fc.initial_resolution or fc.upsample_steps:
+            raise ConfigError(f"{prefix}'field.encoding' = 'multires' has its levels for coarse-to-fine: "
+                              "set 'field.initial_resolution' = 0 and 'field.upsample_steps' = []")
+        if cfg.train.tv_weight > 0:
+            raise ConfigError(f"{prefix}'train.tv_weight' needs 'field.encoding' = 'dense' (a hash table has "
+                              "no neighbouring vertices)")
+    if cfg.method.name == "nerf":
+        _validate_nerf(cfg, prefix)
     if fc.initial_resolution and fc.initial_resolution > fc.resolution:
         raise ConfigError(f"{prefix}'field.initial_resolution' ({fc.initial_resolution}) must not exceed "
                           f"'field.resolution' ({fc.resolution})")
+
+
+def _validate_nerf(cfg: Config, prefix: str) -> None:
+    """method.name = "nerf" samples every ray without a grid: the grid's own options must be off."""
+    mc = cfg.method
+    if mc.skip >= mc.depth:
+        raise ConfigError(f"{prefix}'method.skip' ({mc.skip}) must be below 'method.depth' ({mc.depth})")
+    grid_only = [("occupancy.enabled", cfg.occupancy.enabled), ("visibility.enabled", cfg.visibility.enabled),
+                 ("field.fit_box", cfg.field.fit_box), ("train.tv_weight", cfg.train.tv_weight > 0)]
+    for key, on in grid_only:
+        if on:
+            raise ConfigError(f"{prefix}'method.name' = 'nerf' has no grid: set '{key}' = "
+                              f"{'0' if key == 'train.tv_weight' else 'false'} (configs/nerf.toml does)")

@@ -3,6 +3,7 @@ grid as VTK XML ImageData (.vti, for ParaView / pyvista). Writers are hand-rolle
 from __future__ import annotations
 
 import base64
+import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +55,55 @@ def sample_density(field, aabb: torch.Tensor, resolution, chunk: int = 1 << 18) 
     density = out.reshape(res).cpu().numpy().astype(np.float32)
     spacing = ((hi - lo) / (torch.tensor(res, device=dev, dtype=torch.float32) - 1)).cpu().numpy()
     return DensityGrid(density, lo.cpu().numpy().astype(np.float64), spacing.astype(np.float64))
+
+
+HALF_OPAQUE = math.log(2.0)  # optical depth at which a ray is half opaque
+SMALL_MESH_SHARE = 0.03  # fewer vertices than this share of R^2 (R samples a side): implausibly small (lego: 224 on 96^3)
+MIN_MESH_VERTICES = 32
+
+
+def surface_level(grid: DensityGrid) -> tuple[float, str]:
+    """The isosurface level of a run, from its own density: rays along the lattice's axes (both ways, every
+    column) accumulate optical depth sum(sigma * spacing); where one first becomes half opaque (ln 2), the
+    density there is where that ray meets the surface. The level is the median of those densities, at most
+    half the peak (a soft object's rays turn opaque inside its plateau: its edge is half way up); it
+    follows the run's scale (a young or a soft field is less dense than a converged one). A lattice no
+    ray turns half opaque in gets half its peak too. -> (level, how it was chosen, one line)."""
+    d = np.asarray(grid.density, dtype=np.float32)
+    if not np.isfinite(d).all():
+        raise GridNerfError("density grid has non-finite values")
+    hits = []
+    for axis in range(3):
+        for x in (d, np.flip(d, axis)):
+            # optical depth up to each sample, by the trapezoid rule (the sample itself counts half)
+            tau = (np.cumsum(x, axis=axis, dtype=np.float64) - 0.5 * x) * float(grid.spacing[axis])
+            reached = tau >= HALF_OPAQUE
+            first = np.expand_dims(reached.argmax(axis=axis), axis)
+            hits.append(np.take_along_axis(x, first, axis).squeeze(axis)[reached.any(axis=axis)])
+    values = np.concatenate(hits)
+    lo, hi = float(d.min()), float(d.max())
+    if values.size == 0 or not hi > lo:
+        return 0.5 * (lo + hi), (f"half the density's peak ({hi:.3g}): no ray along the grid's axes becomes half "
+                                 f"opaque")
+    level = float(np.median(values))
+    if level >= 0.5 * (lo + hi):  # rays turn opaque inside a plateau (a soft object): its edge, half way up
+        return 0.5 * (lo + hi), (f"density {0.5 * (lo + hi):.3g}, half the peak: rays along the grid's axes turn "
+                                 f"half opaque only inside its plateau (--level to choose)")
+    level = max(level, lo + 1e-6 * (hi - lo))
+    return level, (f"density {level:.3g}, where rays along the grid's axes turn half opaque (median of "
+                   f"{values.size} rays; --level to choose)")
+
+
+def small_mesh_warning(mesh: "Mesh", grid: DensityGrid, level: float) -> str | None:
+    """A line when the mesh has implausibly few vertices for its lattice (< SMALL_MESH_SHARE of R^2 for
+    R samples a side, at least MIN_MESH_VERTICES), else None."""
+    r = max(grid.density.shape)
+    floor = max(MIN_MESH_VERTICES, int(SMALL_MESH_SHARE * r * r))
+    if len(mesh.vertices) >= floor:
+        return None
+    return (f"the mesh at level {level:.3g} has only {len(mesh.vertices)} vertices (under {floor} for a {r}^3 "
+            f"lattice): the level may sit above most of the density; try a lower --level (the density spans "
+            f"{float(grid.density.min()):.3g} .. {float(grid.density.max()):.3g})")
 
 
 @dataclass
@@ -116,12 +166,14 @@ def write_ply(mesh: Mesh, path: Path) -> None:
     faces = np.empty(nf, dtype=[("k", "u1"), ("i", "<i4", (3,))])
     faces["k"], faces["i"] = 3, mesh.faces
 
+    head = ("\n".join(header) + "\n").encode("ascii")
+
     def write(f):
-        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(head)
         f.write(verts.tobytes())
         f.write(faces.tobytes())
 
-    atomic_write(Path(path), write)
+    atomic_write(Path(path), write, size=len(head) + verts.nbytes + faces.nbytes)
 
 
 def write_obj(mesh: Mesh, path: Path) -> None:

@@ -8,6 +8,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import ops
+from .errors import ConfigError
 from .ops import sh_dim, sh_encode
 from .types import as_resolution
 
@@ -29,6 +30,8 @@ class VoxelField(nn.Module):
     color: decode(x) -> (sigma [N], geometry features [N, geo_feat_dim]), color(geo, d) -> rgb [N, 3], so a
     renderer that already decoded a sample's density (early termination) pays only for its colour.
     """
+
+    fused_dtype = None  # set_fused_mlp: the fused decoder's compute dtype (None: PyTorch's nets)
 
     def __init__(self, aabb: torch.Tensor, resolution=128, feat_dim: int = 16, hidden: int = 64,
                  geo_feat_dim: int = 15, sh_degree: int = 3, density_shift: float = -4.0,
@@ -85,8 +88,27 @@ class VoxelField(nn.Module):
         """World points [N, 3] -> voxel coordinates [N, 3] (0 .. res-1 across the box)."""
         return (x - self.aabb[0].to(x)) * self._scale().to(x)
 
+    def set_fused_mlp(self, mode: str) -> None:
+        """field.fused_mlp: "off" (PyTorch), or "float32" / "float16", the compute precision of the decoder
+        nets as fused Warp kernels on CUDA (the nn.Linear parameters stay the parameters)."""
+        if mode != "off":
+            for name, net in (("density", self.density_net), ("colour", self.color_net)):
+                widths = [m.in_features for m in net if isinstance(m, nn.Linear)] + [net[-1].out_features]
+                if not ops.fused_mlp_fits(widths):
+                    raise ConfigError(f"'field.fused_mlp' = {mode!r}: the {name} MLP's widths {widths} do not fit "
+                                      "the fused kernels (2 or 3 layers, in <= 32, hidden <= 64, out <= 16)")
+        self.fused_dtype = {"off": None, "float32": torch.float32, "float16": torch.float16}[mode]
+
+    def run_mlp(self, net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+        """net(x) [N, out]; through ops.fused_mlp (float32 out) when set_fused_mlp chose it, x is on CUDA
+        and the net is float32."""
+        if self.fused_dtype is None or not x.is_cuda or net[0].weight.dtype != torch.float32:
+            return net(x)
+        layers = [m for m in net if isinstance(m, nn.Linear)]
+        return ops.fused_mlp(x, [m.weight for m in layers], [m.bias for m in layers], self.fused_dtype)
+
     def decode_density(self, feats: torch.Tensor, x: torch.Tensor):
-        h = self.density_net(feats)
+        h = self.run_mlp(self.density_net, feats)
         # density in float32 (float64 kept) when the MLP ran at lower precision under autocast
         h0 = h[:, 0] if h.dtype == torch.float64 else h[:, 0].float()
         sigma = F.softplus(h0 + self.density_shift)
@@ -109,7 +131,8 @@ class VoxelField(nn.Module):
 
     def color(self, geo: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         """Geometry features [N, G] from decode() and unit view directions [N, 3] -> rgb [N, 3]."""
-        return torch.sigmoid(self.color_net(torch.cat([geo, sh_encode(d.to(geo.dtype), self.sh_degree)], -1)))
+        inputs = torch.cat([geo, sh_encode(d.to(geo.dtype), self.sh_degree)], -1)
+        return torch.sigmoid(self.run_mlp(self.color_net, inputs))
 
     def query(self, x: torch.Tensor, d: torch.Tensor):
         sigma, geo = self.decode(x)

@@ -87,8 +87,11 @@ def field_from_config(fc: FieldConfig, aabb: torch.Tensor, resolution=None) -> V
     `resolution` (default fc.resolution: trainers pass their schedule's first), or a MultiresField."""
     resolution = fc.resolution if resolution is None else resolution
     if fc.encoding == "multires":
-        return MultiresField(aabb, resolution, fc.levels, fc.features_per_level, fc.log2_table_size,
-                             fc.base_resolution, fc.max_resolution, fc.hidden, fc.geo_feat_dim, fc.sh_degree,
-                             fc.density_shift, fc.multires_init_scale)
-    return VoxelField(aabb, resolution, fc.feat_dim, fc.hidden, fc.geo_feat_dim, fc.sh_degree, fc.density_shift,
-                      fc.init_scale)
+        field = MultiresField(aabb, resolution, fc.levels, fc.features_per_level, fc.log2_table_size,
+                              fc.base_resolution, fc.max_resolution, fc.hidden, fc.geo_feat_dim, fc.sh_degree,
+                              fc.density_shift, fc.multires_init_scale)
+    else:
+        field = VoxelField(aabb, resolution, fc.feat_dim, fc.hidden, fc.geo_feat_dim, fc.sh_degree,
+                           fc.density_shift, fc.init_scale)
+    field.set_fused_mlp(fc.fused_mlp)
+    return field

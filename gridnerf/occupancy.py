@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from .occupancy_rule import DEFAULT_THRESHOLD, density_threshold
-from .ops import build_bitfield, decayed_max, level_table, march, scatter_max
+from .ops import build_bitfield, decayed_max, level_table, march, march_counts, scatter_max
 from .rays import project, ray_aabb_intersect
 from .sampling import optical_depth_before, transmittance_before
 from .twins import build_bitfield_torch, unpack_bits_torch
@@ -271,6 +271,10 @@ class OccupancyGrid(nn.Module):
                                                  step, self.capacity)
             return ray_idx, t0, t1
         return self._render_samples(field, rays_o, rays_d, step, decode=False)[:3]
+
+    def sample_counts(self, rays_o: torch.Tensor, rays_d: torch.Tensor, step: float) -> torch.Tensor:
+        """Samples a rendering march gives each ray (before early termination) -> [R] int32, no host sync."""
+        return march_counts(rays_o, rays_d, self.aabb.to(rays_o), self.bitfield, self.levels, step)
 
     def sample_decoded(self, field, rays_o: torch.Tensor, rays_d: torch.Tensor, step: float):
         """Rendering only (no grad): sample()'s exact samples plus the field's decoding of them,

@@ -1,6 +1,8 @@
 """render_rays(): the accelerated path — march -> field -> composite (Warp kernels)."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .config import MLP_DTYPE_NAMES
@@ -14,7 +16,8 @@ MLP_DTYPES = dict(zip(MLP_DTYPE_NAMES, (None, torch.float16, torch.bfloat16)))
 
 
 def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.Tensor, step: float,
-                background=None, estimator=None, chunk: int | None = None, mlp_dtype: str = "float32") -> RenderOutput:
+                background=None, estimator=None, chunk: int | None = None, mlp_dtype: str = "float32",
+                chunk_samples: int | None = None) -> RenderOutput:
     """Render rays [R, 3] through `field` (query(x, d) -> sigma, rgb); directions are normalised first.
 
     With `estimator=None` every ray is marched uniformly across the box at `step` (the same samples as
@@ -22,17 +25,20 @@ def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.T
     `estimator.sample(field, rays_o, rays_d, step)` -> packed (ray_indices, t_start, t_end) sorted by ray,
     possibly padded with samples of a dummy ray index R. Without grad, a field with decode/color and an
     estimator with sample_decoded reuse the early-termination pass's density and decode only the colour.
-    `chunk` splits large batches (evaluation); training passes None. mlp_dtype (a key of MLP_DTYPES)
+    `chunk` splits large batches (evaluation) into runs of at most that many rays, and `chunk_samples`
+    (with `chunk`) also into runs of at most about that many marched samples (plan_chunks), which bounds
+    the memory of rendering whatever the occupancy; training passes None. mlp_dtype (a key of MLP_DTYPES)
     runs that rendering path's decoder MLPs under autocast at lower precision (sigma's softplus in float32).
     """
     rays_d = unit_directions(rays_d)
-    if chunk is not None and rays_o.shape[0] > chunk:
-        bgs = [background if background is None or background.dim() == 1 else background[s:s + chunk]
-               for s in range(0, rays_o.shape[0], chunk)]
-        return RenderOutput.cat([
-            render_rays(field, rays_o[s:s + chunk], rays_d[s:s + chunk], aabb, step, bg, estimator,
-                        mlp_dtype=mlp_dtype)
-            for s, bg in zip(range(0, rays_o.shape[0], chunk), bgs)])
+    if chunk is not None and (rays_o.shape[0] > chunk or chunk_samples is not None):
+        spans = plan_chunks(rays_o, rays_d, aabb, step, estimator, chunk, chunk_samples)
+        if len(spans) > 1:
+            return RenderOutput.cat([
+                render_rays(field, rays_o[a:b], rays_d[a:b], aabb, step,
+                            background if background is None or background.dim() == 1 else background[a:b],
+                            estimator, mlp_dtype=mlp_dtype)
+                for a, b in spans])
     n = rays_o.shape[0]
     if estimator is not None and not torch.is_grad_enabled() and hasattr(field, "decode") \
             and hasattr(estimator, "sample_decoded"):
@@ -52,6 +58,32 @@ def render_rays(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.T
     live = (t1 > t0).to(rays_o.dtype)
     spr = torch.zeros(rays_o.shape[0], dtype=rays_o.dtype, device=rays_o.device).index_add(0, idx, live)
     return RenderOutput(out_rgb, opacity, depth, spr[:n])
+
+
+def plan_chunks(rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.Tensor, step: float, estimator=None,
+                max_rays: int = 1 << 15, max_samples: int | None = None) -> list[tuple[int, int]]:
+    """Consecutive [start, end) ray ranges covering R rays (unit directions), each of at most max_rays rays
+    and, with max_samples, at most max_samples + one ray's samples of the rendering march: the estimator's
+    exact counts (its count pass; two host reads), else the dense march's slots (every ray of a run gets
+    the box diagonal's). The memory of rendering a range is then bounded by its samples, not by how much of
+    the box the occupancy grid still marks (all of it early in training)."""
+    n = rays_o.shape[0]
+    cuts = [0]
+    if max_samples is not None and n:
+        if estimator is not None and hasattr(estimator, "sample_counts"):
+            csum = torch.cumsum(estimator.sample_counts(rays_o, rays_d, step).long(), 0)
+            total = int(csum[-1])
+            marks = torch.arange(1, math.ceil(total / max_samples), device=csum.device) * max_samples
+            cuts += sorted({c for c in torch.searchsorted(csum, marks, right=True).tolist() if 0 < c < n})
+        else:
+            diagonal = float((aabb[1] - aabb[0]).norm())
+            per_run = max(1, max_samples // (math.ceil(diagonal / step) + 3))  # uniform_samples' slots a ray
+            max_rays = min(max_rays, per_run)
+    cuts.append(n)
+    spans = []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        spans += [(s, min(s + max_rays, b)) for s in range(a, b, max_rays)]
+    return spans or [(0, 0)]
 
 
 def packed_samples(field, rays_o: torch.Tensor, rays_d: torch.Tensor, aabb: torch.Tensor, step: float,

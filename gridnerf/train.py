@@ -1,6 +1,7 @@
 """Trainer: owns the field, the optimiser, the schedule and the loop. No host sync inside step()."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import weakref
@@ -9,11 +10,13 @@ from dataclasses import dataclass
 import torch
 
 from .config import Config
-from .errors import GridNerfError
+from .errors import DivergedError, GridNerfError
 
-from .rays import camera_rays, pixel_rays
 from .data.types import SceneData, Split
-from .field import VoxelField, default_step, grid_tv
+from .distortion import CameraRays, DirectionCache, view_rays
+from .field import default_step, grid_tv
+from .field_multires import field_from_config
+from .nerf import NerfField, NerfMethod
 from .metrics import psnr, ssim
 from .occupancy import OccupancyGrid, SampleBudget
 from .render import render_rays
@@ -21,6 +24,10 @@ from .types import RenderOutput
 from .grid_adam import MaskedGridAdam
 from .step_graph import GraphedStep, StepGraph, unsupported_reason
 from .visibility import JointDistillation
+
+
+# Steps in a row with a non-finite loss or gradient after which a run counts as diverged (check_health).
+DIVERGED_STREAK = 10
 
 
 def resolve_device(name: str) -> torch.device:
@@ -36,7 +43,8 @@ def scene_from_config(cfg: Config, device: torch.device) -> SceneData:
     from .scenes import SCENES
 
     if sc.source in SCENES:
-        kwargs.update(resolution=sc.resolution, n_train=sc.n_train, n_test=sc.n_test, seed=cfg.train.seed)
+        kwargs.update(resolution=sc.resolution, n_train=sc.n_train, n_test=sc.n_test, seed=cfg.train.seed,
+                      test_resolution=sc.test_resolution)
     else:
         kwargs.update(downscale=sc.downscale)
         if sc.max_images:
@@ -51,7 +59,7 @@ class EvalResult:
     per_view: list[dict]
     samples_per_ray: float
     seconds: float
-    images: list[torch.Tensor]
+    images: list[torch.Tensor] = dataclasses.field(default_factory=list)  # unused: views are not kept
 
 
 class Trainer:
@@ -73,13 +81,21 @@ class Trainer:
                 raise GridNerfError("train.random_background needs training images with an alpha channel "
                                     f"(RGBA); those of {self.scene.name!r} have none")
             self.alpha = train.alpha.to(self.device)
+        # Images without alpha hold their own background (scene.background "auto"): training rays each see a
+        # random colour with the photograph as target, so the field learns what is behind as opaque matter;
+        # for what stays clear, the colours' mean (grey) is the unbiased background to render over.
+        self.own_background = cfg.scene.background == "auto" and train.alpha is None
+        if self.own_background:
+            self.background = torch.full((3,), 0.5, device=self.device)
         self.c2w = train.cameras.c2w.to(self.device)
         self.intrinsics = train.cameras.intrinsics.to(self.device)
         self.width, self.height = train.cameras.width, train.cameras.height
+        self.rays = CameraRays(train.cameras, self.device)  # distorted lenses: directions solved once, here
+        self.direction_cache = DirectionCache()  # evaluation views of distorted cameras
         fc = cfg.field
         self.resolution_schedule = self._resolution_schedule()
-        self.field = VoxelField(self.aabb, self.resolution_schedule[0][1], fc.feat_dim, fc.hidden,
-                                fc.geo_feat_dim, fc.sh_degree, fc.density_shift, fc.init_scale).to(self.device)
+        self.field = (NerfField(self.aabb, cfg.method, fc.resolution) if cfg.method.name == "nerf" else
+                      field_from_config(fc, self.aabb, self.resolution_schedule[0][1])).to(self.device)
         rc = cfg.render
         self.eval_step_size = default_step(self.aabb, rc.step_divisions)
         self.train_step_size = default_step(self.aabb, rc.train_step_divisions or rc.step_divisions)
@@ -88,18 +104,27 @@ class Trainer:
             self.estimator = OccupancyGrid.from_config(cfg.occupancy, self.aabb, self.eval_step_size,
                                                        rc.early_stop_eps, cfg.train.seed,
                                                        rc.round_samples).to(self.device)
-            self.estimator.mark_invisible(self.c2w, self.intrinsics, self.width, self.height)
+            cover = self.rays.covering_pinhole()  # pinhole cameras seeing at least what the lenses see
+            if cover is not None:
+                self.estimator.mark_invisible(self.c2w, *cover)
             self.budget = SampleBudget(cfg.occupancy.max_samples, cfg.train.batch_rays)
         self.global_step = 0
         self.train_seconds = 0.0
         self.non_finite_steps = torch.zeros((), device=self.device)
         self.first_non_finite_step = torch.full((), -1.0, device=self.device)
+        self.non_finite_streak = torch.zeros((), device=self.device)  # the latest steps non-finite in a row
+        self.streak_start = torch.full((), -1.0, device=self.device)  # the step that began that streak
+        self.finite_now = True  # the latest step read by check_health was finite
         self._step_index = torch.zeros((), device=self.device)  # global_step on the device (graph-safe)
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.train.seed)
         # CUDA-graph replay of the step (gridnerf/step_graph.py); None where it cannot run, and why
         self.step_graph_reason = unsupported_reason(cfg.train.cuda_graph, self.device, self.estimator is not None,
                                                     type(self).reduce_gradients is not Trainer.reduce_gradients)
         self.step_graph = StepGraph(self._graphed_step()) if self.step_graph_reason is None else None
+        # the method seam: None = the grid (render_rays through the estimator); else an object with
+        # param_groups(train_cfg) and render(rays_o, rays_d, background, train) -> RenderOutput (gridnerf.nerf)
+        self.method = NerfMethod(self.field, cfg.method, self.generator, rc.chunk, rc.mlp_dtype) \
+            if cfg.method.name == "nerf" else None
         self._build_optimizer()
         self.visibility = JointDistillation.from_trainer(self)  # [visibility] enabled: the head, else None
 
@@ -120,7 +145,7 @@ class Trainer:
     def _resolution_schedule(self) -> list[tuple[int, int]]:
         """[(step, resolution)]: geometric growth from initial_resolution to resolution."""
         fc = self.cfg.field
-        if not fc.initial_resolution or not fc.upsample_steps:
+        if not fc.initial_resolution or not fc.upsample_steps or self.cfg.method.name == "nerf":
             return [(0, fc.resolution)]
         n = len(fc.upsample_steps)
         ratio = (fc.resolution / fc.initial_resolution) ** (1.0 / n)
@@ -132,12 +157,15 @@ class Trainer:
 
     def _build_optimizer(self, state=None):
         tc = self.cfg.train
-        mlp = list(self.field.density_net.parameters()) + list(self.field.color_net.parameters())
+        if self.method is not None:
+            groups = self.method.param_groups(tc)
+        else:
+            mlp = list(self.field.density_net.parameters()) + list(self.field.color_net.parameters())
+            groups = [{"params": [self.field.grid], "lr": tc.lr_grid, "name": "grid"},
+                      {"params": mlp, "lr": tc.lr_mlp, "name": "mlp"}]
         adam = MaskedGridAdam if tc.grid_adam == "masked" else torch.optim.Adam
-        self.optimizer = adam([
-            {"params": [self.field.grid], "lr": tc.lr_grid, "name": "grid"},
-            {"params": mlp, "lr": tc.lr_mlp, "name": "mlp"},
-        ], betas=(0.9, 0.99), eps=1e-15, fused=True, capturable=self.step_graph is not None)
+        self.optimizer = adam(groups, betas=(0.9, 0.99), eps=1e-15, fused=True,
+                              capturable=self.step_graph is not None)
         if state is not None:
             self.optimizer.load_state_dict(state)
         self.settle_param_groups()
@@ -197,17 +225,18 @@ class Trainer:
     def sample_batch(self, n_rays: int):
         """Random training rays across all pixels of all views: origins, dirs [n, 3], target rgb [n, 3] and
         the background [3] (the scene's) or [n, 3] (train.random_background: a random colour a ray, the
-        target recomposited over it from the image's alpha, so empty space cannot pass for background)."""
+        target recomposited over it from the image's alpha, so empty space cannot pass for background;
+        own_background: a random colour a ray under the photograph's pixel as it is)."""
         n_img, h, w = self.images.shape[:3]
         flat = torch.randint(0, n_img * h * w, (n_rays,), device=self.device, generator=self.generator)
         img = flat // (h * w)
         pix = flat % (h * w)
         row, col = pix // w, pix % w
-        u = col.float() + 0.5
-        v = row.float() + 0.5
-        o, d = pixel_rays(self.c2w[img], self.intrinsics[img], u, v)
+        o, d = self.rays.pixel_rays(img, row, col)
         target = self.images[img, row, col]
         if self.alpha is None:
+            if self.own_background:  # the photograph's own background: the target stays as it is
+                return o, d, target, torch.rand(n_rays, 3, device=self.device, generator=self.generator)
             return o, d, target, self.background
         background = torch.rand(n_rays, 3, device=self.device, generator=self.generator)
         clear = (1.0 - self.alpha[img, row, col])[:, None]
@@ -257,8 +286,10 @@ class Trainer:
             # set of sample positions (the stratified sampling of nerfacc and instant-ngp).
             u = torch.rand(n_rays, 1, device=self.device, generator=self.generator, dtype=o.dtype)
             o = o - (u * self.train_step_size) * d
-        out = render_rays(self.field, o, d, self.aabb, self.train_step_size, background, self.estimator)
+        out = self.render_batch(o, d, background, train=True)
         loss = torch.mean((out.rgb - target) ** 2)
+        if out.aux_rgb is not None:  # NeRF's coarse network: the same photometric loss
+            loss = loss + torch.mean((out.aux_rgb - target) ** 2)
         if self.cfg.train.tv_weight > 0:
             loss = loss + self.cfg.train.tv_weight * grid_tv(self.field.grid, 4 * n_rays, self.generator)
         self.optimizer.zero_grad(set_to_none=True)
@@ -282,17 +313,32 @@ class Trainer:
         # in place, from the device step index: a replayed graph must update these very tensors
         self.first_non_finite_step.copy_(torch.where((found > 0) & (self.first_non_finite_step < 0),
                                                      self._step_index, self.first_non_finite_step))
+        self.streak_start.copy_(torch.where((found > 0) & (self.non_finite_streak == 0), self._step_index,
+                                            self.streak_start))
+        self.non_finite_streak.copy_((self.non_finite_streak + found) * found)
 
-    def check_health(self, max_non_finite: int = 100):
-        """Read the non-finite counters (a host sync: call it at log intervals, not every step).
-
-        Returns (count, first step) of skipped steps so far; raises GridNerfError once more than
-        `max_non_finite` steps were skipped, as the run has then diverged.
-        """
+    def check_health(self, max_non_finite: int = 100, final: bool = False):
+        """(count, first step) of the skipped steps so far; a host sync: call it at log points and before a
+        checkpoint. DivergedError when a parameter is NaN/inf, or the last DIVERGED_STREAK steps (2 with
+        `final`) all had a non-finite loss or gradient (the same parameters failed on fresh batches), or
+        over `max_non_finite` were skipped. Sets `finite_now`: the latest step was finite."""
         count, first = int(self.non_finite_steps), int(self.first_non_finite_step)
-        if count > max_non_finite:
-            raise GridNerfError(f"training diverged: {count} steps had a non-finite loss or gradient "
-                                f"(first at step {first}); the last checkpoint is intact")
+        streak, start = int(self.non_finite_streak), int(self.streak_start)
+        named = list(self.field.named_parameters())
+        finite = torch.stack([torch.isfinite(p).all() for _, p in named]).tolist() if named else []
+        bad = [name for (name, _), ok in zip(named, finite) if not ok]
+        tc = self.cfg.train
+        cause = (f"likely cause: a learning rate too high (train.lr_grid = {tc.lr_grid:g}, train.lr_mlp = "
+                 f"{tc.lr_mlp:g}); lower it (or look for NaN/inf in the training images)")
+        if bad:
+            raise DivergedError(f"training diverged by step {self.global_step}: the field's {bad[0]} holds NaN/inf; "
+                                f"{cause}", start if start >= 0 else self.global_step)
+        if streak >= (2 if final else DIVERGED_STREAK) or count > max_non_finite:
+            at = start if streak else first
+            many = f"{streak} steps in a row" if streak else f"{count} steps"
+            raise DivergedError(f"training diverged at step {at}: the loss or a gradient was NaN/inf in {many} "
+                                f"(their updates skipped); {cause}", at)
+        self.finite_now = streak == 0
         return count, first
 
     def reduce_gradients(self) -> None:
@@ -332,31 +378,51 @@ class Trainer:
     @torch.no_grad()
     def render_view(self, split: Split, i: int):
         cams = split.cameras
-        o, d = camera_rays(cams.c2w[i].to(self.device), cams.intrinsics[i].to(self.device), cams.width,
-                           cams.height)
+        o, d = view_rays(cams, i, self.device, self.direction_cache)
         self.field.eval()
-        out = render_rays(self.field, o, d, self.aabb, self.eval_step_size, self.background, self.estimator,
-                          chunk=self.cfg.render.chunk, mlp_dtype=self.cfg.render.mlp_dtype)
+        out = self.render_batch(o, d, self.background, train=False)
         return out.rgb.reshape(cams.height, cams.width, 3), out
 
+    def render_batch(self, rays_o: torch.Tensor, rays_d: torch.Tensor, background, train: bool) -> RenderOutput:
+        """Rays [R, 3] -> RenderOutput by the method (the one seam between this loop and what is trained):
+        the grid marches through the occupancy estimator (render_rays; train: the training step size, one
+        batch; else the evaluation step in chunks of at most render.chunk rays and ~render.chunk_samples
+        samples, memory bounded on any device, at render.mlp_dtype); another method renders itself."""
+        if self.method is not None:
+            return self.method.render(rays_o, rays_d, background, train)
+        if train:
+            return render_rays(self.field, rays_o, rays_d, self.aabb, self.train_step_size, background,
+                               self.estimator)
+        rc = self.cfg.render
+        return render_rays(self.field, rays_o, rays_d, self.aabb, self.eval_step_size, background, self.estimator,
+                           chunk=rc.chunk, mlp_dtype=rc.mlp_dtype, chunk_samples=rc.chunk_samples)
+
     @torch.no_grad()
-    def evaluate(self, split_name: str = "test", max_views: int = 0, with_ssim: bool = True) -> EvalResult:
+    def evaluate(self, split_name: str = "test", max_views: int = 0, with_ssim: bool = True,
+                 on_view=None) -> EvalResult:
+        """Score the first max_views views (0 = all) of a split, one view at a time (none is kept).
+        on_view(i, image [H, W, 3], target [H, W, 3], RenderOutput) after each (progress, comparison
+        images); its time is not counted in `seconds`."""
         split = getattr(self.scene, split_name)
         if split is None or len(split) == 0:
             raise ValueError(f"scene has no '{split_name}' split")
         n = len(split) if not max_views else min(max_views, len(split))
-        views, images, spr = [], [], []
+        views, spr = [], []
         self._sync()
-        start = time.perf_counter()
+        start, aside = time.perf_counter(), 0.0
         for i in range(n):
             img, out = self.render_view(split, i)
             target = split.images[i].to(self.device)
             views.append({"view": split.names[i] if split.names else str(i), "psnr": psnr(img, target),
                           "ssim": ssim(img, target) if with_ssim else torch.tensor(math.nan)})
             spr.append(out.samples_per_ray.mean())
-            images.append(img.clamp(0, 1).cpu())
+            if on_view is not None:
+                self._sync()
+                t = time.perf_counter()
+                on_view(i, img, target, out)
+                aside += time.perf_counter() - t
         self._sync()
-        seconds = time.perf_counter() - start
+        seconds = time.perf_counter() - start - aside
         per_view = [{k: (float(v) if torch.is_tensor(v) else v) for k, v in row.items()} for row in views]
         mean = lambda key: sum(r[key] for r in per_view) / len(per_view)
-        return EvalResult(mean("psnr"), mean("ssim"), per_view, float(torch.stack(spr).mean()), seconds, images)
+        return EvalResult(mean("psnr"), mean("ssim"), per_view, float(torch.stack(spr).mean()), seconds)

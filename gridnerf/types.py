@@ -9,12 +9,15 @@ import torch
 @dataclass
 class RenderOutput:
     """Per-ray render results: rgb [R, 3], opacity [R], depth [R] (weighted mean of sample
-    midpoints, not normalised by opacity) and samples_per_ray [R] (samples actually evaluated)."""
+    midpoints, not normalised by opacity) and samples_per_ray [R] (samples actually evaluated).
+    aux_rgb [R, 3]: another estimate of the same pixels that training fits with the same photometric loss
+    (NeRF's coarse network); None for the grid and outside training."""
 
     rgb: torch.Tensor
     opacity: torch.Tensor
     depth: torch.Tensor
     samples_per_ray: torch.Tensor
+    aux_rgb: torch.Tensor | None = None
 
     @staticmethod
     def cat(parts: list["RenderOutput"]) -> "RenderOutput":

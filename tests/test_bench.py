@@ -32,7 +32,8 @@ def test_bench_compare_dense_writes_the_contract(tmp_path):
     import imageio.v3 as iio
 
     compare = iio.imread(out / "compare_000.png")  # ground truth | render | error, two views by default
-    assert compare.shape == (32, 96, 3) and compare[:, :24].std() > 5 and (out / "compare_001.png").exists()
+    # labelled (a 22-pixel strip), each 32-pixel panel enlarged 5x to 160 so that its label fits
+    assert compare.shape == (22 + 160, 480, 3) and compare[22:, :160].std() > 5 and (out / "compare_001.png").exists()
     assert "speedup" in stdout
 
 

@@ -57,7 +57,8 @@ def test_demo_preset_trains_spheres_past_28_db_and_skipping_keeps_its_psnr(tmp_p
     Then issue 3's proof at the default occupancy threshold, over the test set: the accelerated and dense
     renders >= 45 dB apart on average, and their mean PSNRs against ground truth within 0.1 dB (single
     views differ by up to ~0.2 dB, the accelerated one better: it leaves out the faint fog of skipped cells)."""
-    rc, _, err = gridnerf("train", "--config", "demo", "--device", "cpu", "--no-progress", "--out", tmp_path / "demo")
+    rc, _, err = gridnerf("train", "--config", "demo", "--device", "cpu", "--no-progress", "--out", tmp_path / "demo",
+                          "--set", "scene.test_resolution=64")  # the demo judges at 256: 16x the dense renders
     assert rc == 0, err
     m = json.loads((tmp_path / "demo" / "metrics.json").read_text())
     assert m["steps"] == 400 and len(m["per_view"]) == 8
@@ -141,7 +142,7 @@ def test_render_split_pngs_and_video(tiny_run, tmp_path):
 def test_render_orbit(tiny_run):
     rc, out, err = gridnerf("render", tiny_run, "--orbit", "--frames", "3")
     assert rc == 0, err
-    assert len(list((tiny_run / "renders").glob("orbit_*.png"))) == 3
+    assert len(list((tiny_run / "renders" / "orbit").glob("orbit_*.png"))) == 3  # in their own folder
     meta, frames = decode_mp4(tiny_run / "renders" / "orbit.mp4")
     assert len(frames) == 3
 
@@ -279,12 +280,10 @@ def test_sigint_writes_checkpoint_and_exits_130(tmp_path):
 
 # --------------------------------------------------------------------------- misc CLI behaviour
 
-def test_no_arguments_means_train_default(monkeypatch):
-    seen = {}
-    monkeypatch.setattr("gridnerf.cli.train.cmd_train", lambda args: seen.setdefault("args", args) and 0)
+def test_no_arguments_prints_the_help(monkeypatch):
+    monkeypatch.setattr("gridnerf.cli.train.cmd_train", lambda args: pytest.fail("a bare gridnerf trained"))
     rc, out, err = gridnerf()
-    assert rc == 0 and seen["args"].command == "train"
-    assert seen["args"].config is None and seen["args"].out is None and seen["args"].data is None
+    assert rc == 0 and out.startswith("usage: gridnerf") and "train" in out
 
 
 def test_python_m_gridnerf_help():

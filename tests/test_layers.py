@@ -18,17 +18,17 @@ ROOTS = {"gridnerf": "gridnerf", "kernels": "gridnerf.kernels", "viz": "gridnerf
 LAYERS: list[tuple[str, ...]] = [
     ("gridnerf.errors", "gridnerf.types", "gridnerf.occupancy_rule", "gridnerf.files", "gridnerf.kernels"),
     ("gridnerf.config", "gridnerf.rays", "gridnerf.sampling", "gridnerf.metrics", "gridnerf.progress",
-     "gridnerf.distortion"),
-    ("gridnerf.configfile",),
+     "gridnerf.distortion", "gridnerf.resources", "gridnerf.images"),
+    ("gridnerf.configfile", "gridnerf.footprint"),
     ("gridnerf.twins",),
     ("gridnerf.ops",),
     ("gridnerf.data",),
     ("gridnerf.field", "gridnerf.field_multires", "gridnerf.occupancy", "gridnerf.density_grid",
-     "gridnerf.grid_adam", "gridnerf.render", "gridnerf.reference"),
+     "gridnerf.grid_adam", "gridnerf.render", "gridnerf.reference", "gridnerf.nerf"),
     ("gridnerf.visibility", "gridnerf.relight", "gridnerf.export", "gridnerf.scenes"),
     ("gridnerf.checkpoint", "gridnerf.rundir", "gridnerf.step_graph"),
     ("gridnerf.train",),
-    ("gridnerf.distributed", "gridnerf.bench"),
+    ("gridnerf.distributed", "gridnerf.bench", "gridnerf.bench_methods", "gridnerf.bench_report", "gridnerf.viewer"),
     ("gridnerf.cli", "gridnerf.viz", "gridnerf.__main__", "gridnerf"),
 ]
 

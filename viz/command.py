@@ -103,7 +103,8 @@ def add_parser(subparsers):
     p.add_argument("--level", default=None, metavar="K|all",
                    help="occupancy level (0 = finest, the default) or 'all' side by side")
     p.add_argument("--threshold", type=float, metavar="SIGMA",
-                   help="isosurface density (default: ln 2 / voxel, half opacity across one voxel)")
+                   help="isosurface density (default: as `gridnerf export`, where rays along the grid's axes "
+                        "turn half opaque)")
     p.add_argument("--screenshot", metavar="OUT.png", help="render off-screen to this PNG instead of a window")
     p.add_argument("--html", metavar="OUT.html", help="write an interactive web page (needs trame-pyvista)")
     p.add_argument("--save", metavar="OUT", help="save what is shown: .ply/.obj meshes, .vti grids "

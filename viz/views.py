@@ -62,14 +62,17 @@ class View:
         ds = "" if shown is None or shown.factor == 1 else f" (downsampled {shown.factor}x)"
         return f"{text}{dims}{ds}  step {step}{extra}"
 
-    def threshold(self, threshold):
+    def threshold(self, threshold, say: bool = True):
+        """--threshold, else the isosurface level of export.surface_level (noted when `say`)."""
         if threshold is not None:
             if not math.isfinite(threshold) or threshold <= 0:
                 raise ConfigError(f"--threshold {threshold}: must be a positive density")
             return float(threshold)
-        voxel = float(self.field.voxel_size().max())
-        t = math.log(2.0) / voxel
-        self.note(f"isosurface at density {t:.3g} (half opacity across one voxel; --threshold to change)")
+        from ..export import surface_level
+
+        t, how = surface_level(_as_density_grid(self.density_grid()))  # the rule of `gridnerf export`
+        if say:
+            self.note(f"isosurface at {how.replace('--level', '--threshold')}")
         return t
 
     def frusta(self, split: str, thumbnails: bool):
@@ -187,6 +190,9 @@ class View:
         t = self.threshold(threshold)
         shown_vol = self.shown(self.density_grid(), "density", "mean")
         shown = isosurface(shown_vol, t)
+        small = ex.small_mesh_warning(shown, _as_density_grid(shown_vol), t)
+        if small:
+            self.note(f"warning: {small.replace('--level', '--threshold')}")
         if colour == "field":
             ex.color_vertices(self.field, shown, self.t.device)
         return shown, shown_vol, t
@@ -317,7 +323,7 @@ class View:
         scenes.add_box(pl, self.aabb)
         try:  # the object, faintly, so that cameras looking past it stand out
             vol = self.shown(self.density_grid(), "density", "mean")
-            t = threshold if threshold is not None else math.log(2.0) / float(self.field.voxel_size().max())
+            t = self.threshold(threshold, say=False)
             scenes.add_isosurface(pl, isosurface(vol, t), self.aabb, opacity=0.4)
         except GridNerfError as e:
             self.note(f"no isosurface to show with the cameras ({e})")
@@ -353,7 +359,7 @@ class View:
         scenes.add_box(pl, self.aabb)
         try:
             vol = self.shown(self.density_grid(), "density", "mean")
-            t = threshold if threshold is not None else math.log(2.0) / float(self.field.voxel_size().max())
+            t = self.threshold(threshold, say=False)
             scenes.add_isosurface(pl, isosurface(vol, t), self.aabb, opacity=0.5)
         except GridNerfError as e:
             self.note(f"no isosurface to show around the point ({e})")
@@ -381,3 +387,11 @@ def visibility_head(trainer, run_path=None):
     if head is not None and callable(head):
         return head, "joint"
     return None, None
+
+
+def _as_density_grid(volume):
+    """A grids.Volume of density as gridnerf.export's DensityGrid (vertex samples)."""
+    from ..export import DensityGrid
+
+    v = volume.as_points()
+    return DensityGrid(np.ascontiguousarray(v.values, dtype=np.float32), v.origin, v.spacing)

@@ -29,6 +29,9 @@ def register(subparsers) -> None:
     p.add_argument("--repeats", type=int, default=3,
                    help="timed passes over the rendered views; the median is reported (default 3)")
     p.add_argument("--out", required=True, metavar="DIR", help="where bench.json and bench.png go")
+    from .bench_methods import add_arguments
+
+    add_arguments(p)  # --methods, --method-set
     p.set_defaults(func=cmd_bench)
 
 
@@ -37,7 +40,7 @@ def cmd_bench(args) -> int:
     from ..configfile import resolve_config, validate
     from ..errors import ConfigError
     from ..scenes.source import source_config
-    from .runs import load_run
+    from .runs import check_finite, load_run
 
     try:
         budgets = sorted(float(b) for b in args.budgets.split(","))
@@ -47,6 +50,15 @@ def cmd_bench(args) -> int:
         raise ConfigError("--budgets: every budget must be > 0 seconds")
     if args.repeats < 1:
         raise ConfigError(f"--repeats {args.repeats}: expected at least 1 timed pass")
+    from .runs import quiet_warp
+
+    quiet_warp()
+    if args.methods:
+        from .bench_methods import cmd_bench_methods
+
+        return cmd_bench_methods(args, budgets)
+    if args.method_set:
+        raise ConfigError("--method-set configures one method of --methods: name them with --methods")
     if args.no_skip_set and (args.run or not args.compare_dense):
         raise ConfigError("--no-skip-set configures the run without skipping: it needs --compare-dense "
                           "and a training bench (not --run)")
@@ -55,7 +67,7 @@ def cmd_bench(args) -> int:
     if args.run:
         from ..rundir import RunDir
 
-        trainer = load_run(RunDir(args.run), args.device)
+        trainer = load_run(RunDir(args.run), args.device, allow_non_finite=getattr(args, "allow_non_finite", False))
         cfg, scene = trainer.cfg, trainer.scene
     else:
         sets = list(args.set) + ([f"train.device={args.device}"] if args.device else [])
@@ -78,6 +90,7 @@ def cmd_bench(args) -> int:
                       dense_views=args.dense_views, compare_views=args.compare_views, no_skip_cfg=no_skip_cfg,
                       repeats=args.repeats)
     acc = bench["accelerated"]
+    check_finite(f"bench {out}", {"the accelerated PSNR": acc["psnr"]})
     print(f"bench ({bench['card']}): accelerated {acc['psnr']:.2f} dB, {acc['ms_per_view']:.1f} ms/view, "
           f"{acc['samples_per_ray']:.1f} samples/ray", end="")
     if "dense" in bench:

@@ -1,13 +1,12 @@
 """`gridnerf export`: a run's density as a marching-cubes mesh (.ply / .obj) and a VTK grid (.vti)."""
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 
 from ..errors import ConfigError
 from .report import PROG
-from .runs import load_run
+from .runs import check_finite, finite_float, load_run
 
 
 def register(sub, common) -> None:
@@ -16,7 +15,9 @@ def register(sub, common) -> None:
     p.add_argument("--mesh", metavar="OUT.ply|OUT.obj")
     p.add_argument("--grid", metavar="OUT.vti", help="VTK ImageData with density and occupancy (ParaView)")
     p.add_argument("--resolution", type=int, metavar="N", help="samples per axis (default: the field's grid)")
-    p.add_argument("--level", type=float, help="density iso-level (default: ln 2 / voxel size)")
+    p.add_argument("--level", type=finite_float,
+                   help="density iso-level (default: where rays along the grid's axes turn half opaque, "
+                        "from the run's own density)")
     p.add_argument("--device", metavar="DEV")
     p.set_defaults(func=cmd_export)
 
@@ -30,26 +31,30 @@ def cmd_export(args) -> int:
             raise ConfigError(f"{p}: expected a {' or '.join(kinds)} file")
     if args.resolution is not None and args.resolution < 2:
         raise ConfigError(f"--resolution must be >= 2, not {args.resolution}")
+    if args.resolution is not None:
+        from ..resources import check_lattice
+
+        check_lattice("--resolution", args.resolution)  # the lattice lives in host memory
     run = RunDir(args.run)
     mesh_path = Path(args.mesh) if args.mesh else None
     grid_path = Path(args.grid) if args.grid else None
     if mesh_path is None and grid_path is None:
         mesh_path, grid_path = run.path / "mesh.ply", run.path / "density.vti"
-    trainer = load_run(run, args.device, training_views=False)
+    trainer = load_run(run, args.device, training_views=False,
+                       allow_non_finite=getattr(args, "allow_non_finite", False))
     field = trainer.field
     grid = ex.sample_density(field, *ex.default_lattice(field, trainer.aabb, args.resolution))
-    voxel = float(field.voxel_size().max())
+    check_finite(f"{run.path}: export", {"the sampled density": grid.density})
     level = args.level
-    if level is None:
-        level = math.log(2.0) / voxel  # a segment one voxel long is half opaque
-        peak = float(grid.density.max())
-        if peak <= level:
-            print(f"{PROG}: note: density peaks at {peak:.3g}, below the default level {level:.3g} "
-                  f"(ln 2 / voxel); using half the peak (set --level to choose)", file=sys.stderr)
-            level = 0.5 * peak
+    if level is None and mesh_path is not None:  # the rule `inspect --what isosurface` uses too
+        level, how = ex.surface_level(grid)
+        print(f"{PROG}: isosurface at {how}", file=sys.stderr)
     msg = []
     if mesh_path is not None:
         mesh = ex.marching_cubes(grid, level)
+        small = ex.small_mesh_warning(mesh, grid, level)
+        if small:
+            print(f"{PROG}: warning: {small}", file=sys.stderr)
         ex.color_vertices(field, mesh, trainer.device)
         mesh_path.parent.mkdir(parents=True, exist_ok=True)
         ex.write_mesh(mesh, mesh_path)

@@ -21,6 +21,8 @@ PLUGINS: list[tuple[str, str]] = [
     ("bench", "gridnerf.cli.bench"),
     ("inspect", "gridnerf.viz.cli"),
     ("distill relight", "gridnerf.cli.visibility"),
+    ("view", "gridnerf.cli.view"),
+    ("config", "gridnerf.cli.config"),
 ]
 
 # register(subparsers, common) of the built-in commands, in --help's order
@@ -78,13 +80,27 @@ def _stub(sub, names: str, module: str, error: Exception) -> None:
             p.set_defaults(func=unavailable)
 
 
+def version() -> str:
+    """The installed package's version."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as installed
+
+    try:
+        return installed("gridnerf")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="show tracebacks on errors")
     common.add_argument("--threads", type=int, metavar="N", default=argparse.SUPPRESS,
                         help="CPU threads for torch (default: $GRIDNERF_THREADS, else the idle cores)")
+    common.add_argument("--allow-non-finite", action="store_true", default=argparse.SUPPRESS,
+                        help="load a checkpoint holding NaN/inf values (refused by default: a diverged run)")
     parser = Parser(prog=PROG, description="Voxel-grid NeRF with Warp kernels.")
+    parser.add_argument("--version", action="version", version=f"{PROG} {version()}")
     parser.add_argument("--debug", action="store_true", default=False, help="show tracebacks on errors")
     parser.add_argument("--threads", type=int, metavar="N", default=None,
                         help="CPU threads for torch (default: $GRIDNERF_THREADS, else the idle cores)")

@@ -9,6 +9,9 @@ from __future__ import annotations
 import dataclasses
 import time
 
+from .report import created, hold
+from .runs import check_finite, finite_float
+
 HEAD_FILE = "visibility.pt"
 STATS_FILE = "visibility.json"
 
@@ -29,8 +32,8 @@ def register(sub) -> None:
     p.add_argument("--light", required=True, metavar="SPEC", help="dir:THETA,PHI | point:X,Y,Z | env:FILE.hdr|png")
     p.add_argument("--visibility", choices=("head", "march"), default="head",
                    help="shadows from RUN/visibility.pt (head) or by marching the density grid (march)")
-    p.add_argument("--intensity", type=float, default=1.0)
-    p.add_argument("--ambient", type=float, default=0.1)
+    p.add_argument("--intensity", type=finite_float, default=1.0)
+    p.add_argument("--ambient", type=finite_float, default=0.1)
     p.add_argument("--env-samples", type=int, default=64, metavar="K")
     p.add_argument("--indirect", type=int, default=0, metavar="K", help="one-bounce indirect with K directions")
     p.add_argument("--split", default="test", choices=("test", "train", "val"))
@@ -90,6 +93,7 @@ def _summary(stats: dict, seconds: float | None, path) -> str:
 def cmd_distill(args) -> int:
     import torch
 
+    from ..resources import check_march_grid
     from ..rundir import RunDir
     from ..visibility import SEED_OFFSET, Distiller, MarchGrid, save_head, seeded_head
     from .runs import load_run
@@ -100,12 +104,15 @@ def cmd_distill(args) -> int:
     if args.grid_resolution:
         _at_least("--grid-resolution", args.grid_resolution, 2)
     run = RunDir(args.run)
-    trainer = load_run(run, args.device)
+    trainer = load_run(run, args.device, allow_non_finite=getattr(args, "allow_non_finite", False))
     vc = trainer.cfg.visibility
     if args.batch:
         vc = dataclasses.replace(vc, batch=args.batch)
     if args.grid_resolution:
         vc = dataclasses.replace(vc, grid_resolution=args.grid_resolution)
+    check_march_grid("--grid-resolution", vc.grid_resolution or max(trainer.field.resolution),
+                     max(vc.batch, args.eval_pairs), trainer.device)
+    hold(run.lock())  # distill writes into RUN: one writer at a time (a training run holds it too)
     field = trainer.field.eval()
     dev = trainer.device
     seed = trainer.cfg.train.seed + SEED_OFFSET
@@ -128,6 +135,8 @@ def cmd_distill(args) -> int:
     stats = held_out_stats(head, grid, surface_rays(trainer, 1 << 15), args.eval_pairs, dist.jitter, gen)
     stats.update(steps=args.steps, distill_seconds=seconds, source="distill", final_loss=float(loss),
                  non_finite_steps=int(dist.non_finite))
+    check_finite(f"{run.path}: distilled head", {"its held-out |dV|": stats["mean_abs_v"],
+                                                 "its final loss": stats["final_loss"]})
     save_head(head, vc, run.path / HEAD_FILE, stats)
     run.write_json(STATS_FILE, stats)
     print(_summary(stats, seconds, run.path / HEAD_FILE))
@@ -178,6 +187,7 @@ def cmd_relight(args) -> int:
     from ..errors import GridNerfError
     from ..files import atomic_write_bytes
     from ..relight import head_visibility, light_orbit, march_visibility, parse_light, relight_view
+    from ..resources import check_frame_count, check_frames
     from ..rundir import RunDir
     from ..visibility import MarchGrid, load_head
     from .runs import load_run, write_video
@@ -187,6 +197,8 @@ def cmd_relight(args) -> int:
                              ("--max-views", args.max_views, 0), ("--orbit-light", args.orbit_light, 0),
                              ("--fps", args.fps, 1)):
         _at_least(name, value, low)
+    if args.orbit_light:
+        check_frame_count("--orbit-light", args.orbit_light)
     # bad input first, before the (slower) run is loaded
     light = parse_light(args.light, args.intensity, args.env_samples)
     if args.orbit_light and light.kind != "dir":
@@ -197,7 +209,8 @@ def cmd_relight(args) -> int:
     if args.visibility == "head" and not head_path.is_file():
         raise GridNerfError(f"{head_path}: no visibility head: run `gridnerf distill {run.path}` (or train "
                             f"with [visibility] enabled = true), or relight with --visibility march")
-    trainer = load_run(run, args.device, training_views=args.split == "train")
+    trainer = load_run(run, args.device, training_views=args.split == "train",
+                       allow_non_finite=getattr(args, "allow_non_finite", False))
     field = trainer.field.eval()
     if args.visibility == "head":
         vis = head_visibility(load_head(head_path, trainer.aabb, trainer.device).eval())
@@ -212,17 +225,23 @@ def cmd_relight(args) -> int:
               estimator=trainer.estimator, indirect_samples=args.indirect, chunk=trainer.cfg.render.chunk,
               generator=gen)
     out_dir = run.renders / "relight"
-    out_dir.mkdir(parents=True, exist_ok=True)
     cams = split.cameras
+    if args.orbit_light:
+        check_frames("--orbit-light", args.orbit_light, cams.width, cams.height)
+    made = created()  # removed again if this command fails
+    made.mkdir(run.renders)
+    hold(run.lock_renders())  # one writer of RUN/renders at a time (render holds it too)
+    made.mkdir(out_dir)
     dev = trainer.device
 
     def render(i, lt):
         img = relight_view(field, cams.c2w[i].to(dev), cams.intrinsics[i].to(dev), cams.width, cams.height,
                            trainer.aabb, trainer.eval_step_size, lt, vis, **kw)
+        check_finite(f"{run.path}: relit {args.split} view {i}", {"the image": img})
         return (img.cpu().numpy() * 255 + 0.5).astype(np.uint8)
 
     def write_png(name, img):
-        atomic_write_bytes(out_dir / f"{name}.png", iio.imwrite("<bytes>", img, extension=".png"))
+        atomic_write_bytes(made.file(out_dir / f"{name}.png"), iio.imwrite("<bytes>", img, extension=".png"))
 
     if args.orbit_light:
         theta = float(torch.rad2deg(torch.arccos(light.direction[2].clamp(-1, 1))))
@@ -231,14 +250,20 @@ def cmd_relight(args) -> int:
             frames.append(render(0, lt))
             write_png(f"light_orbit_{k:03d}", frames[-1])
         video = out_dir / "light_orbit.mp4"
+        made.keep()  # the frames are written: a failing mp4 leaves them (its message points to them)
         write_video(video, frames, args.fps, frames_dir=out_dir)
         print(f"relit view 0 of {args.split} under {len(frames)} light directions ({args.visibility} visibility) "
               f"-> {out_dir}/light_orbit_*.png, {video}")
         return 0
     n = len(split) if not args.max_views else min(args.max_views, len(split))
+    from .runs import view_bar
+
+    bar = view_bar(n, f"relight {args.split}")
     for i in range(n):
         # numbered as `gridnerf render` numbers its views: dataset names are paths ("./test/r_0")
         write_png(f"{args.split}_{i:03d}", render(i, light))
+        bar.update(1)
+    bar.close()
     print(f"relit {n} {args.split} views under {args.light} ({args.visibility} visibility) -> {out_dir}")
     return 0
 

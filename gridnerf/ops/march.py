@@ -50,3 +50,16 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
     if with_resume:
         return ray_indices, t_start, t_end, demand, resume
     return ray_indices, t_start, t_end, demand
+
+
+def march_counts(rays_o, rays_d, aabb, bitfield, levels, step: float) -> torch.Tensor:
+    """How many samples `march` gives each ray -> counts [R] int32 (the count pass alone, no host sync):
+    what rendering uses to cut a view into chunks of bounded size before any sample is allocated."""
+    n, dev, dt = rays_o.shape[0], rays_o.device, rays_o.dtype
+    none = torch.empty(0, dtype=torch.int32, device=dev)
+    head = [rays_o.contiguous(), rays_d.to(dt).contiguous(), aabb.to(dt).contiguous(), bitfield.contiguous(), levels,
+            levels.shape[0], warp_scalar(step, dt), none, 0]
+    counts = alloc_output((n,), rays_o, torch.int32)
+    if n:
+        launch(march_kernels.march_count, n, head, [counts, none], dev)
+    return counts

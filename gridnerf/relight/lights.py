@@ -59,8 +59,15 @@ def fibonacci_directions(n: int) -> torch.Tensor:
 
 
 def read_hdr(path: Path) -> np.ndarray:
-    """A Radiance .hdr (RGBE, flat or new-style RLE) -> float32 [H, W, 3]."""
-    data = Path(path).read_bytes()
+    """A Radiance .hdr (RGBE, flat or new-style RLE) -> float32 [H, W, 3]; a regular file of at most
+    IMAGE_LIMIT bytes declaring at most MAX_PIXELS pixels (else GridNerfError, before decoding)."""
+    from ..data.blender import IMAGE_LIMIT, MAX_PIXELS
+    from ..files import UnsafeFile, read_regular
+
+    try:
+        data = read_regular(Path(path), IMAGE_LIMIT)
+    except UnsafeFile as e:
+        raise GridNerfError(f"{path}: {e} (expected a Radiance .hdr environment map)") from None
     pos = 0
     while True:  # header lines until an empty one
         end = data.index(b"\n", pos)
@@ -74,6 +81,9 @@ def read_hdr(path: Path) -> np.ndarray:
     if len(dims) != 4 or dims[0] not in (b"-Y", b"+Y"):
         raise GridNerfError(f"{path}: unsupported .hdr orientation {dims!r}")
     h, w = int(dims[1]), int(dims[3])
+    if h * w > MAX_PIXELS:
+        raise GridNerfError(f"{path}: refused: the map declares {w}x{h} = {w * h:,} pixels, over the limit of "
+                            f"{MAX_PIXELS:,} (a decompression bomb?)")
     buf = np.frombuffer(data, dtype=np.uint8, offset=pos)
     img = np.zeros((h, w, 4), dtype=np.uint8)
     i = 0
