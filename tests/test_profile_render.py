@@ -27,8 +27,10 @@ def test_profile_render_reports_time_and_trace(tmp_path, one_cli_thread, monkeyp
     assert rows["rounds"]["marched_per_ray"] <= rows["as_run"]["marched_per_ray"]
     assert abs(rows["half"]["psnr"] - rows["as_run"]["psnr"]) < 0.05 and rows["half"]["ms_per_view"] > 0
     assert res["views"] == 1 and res["chunk"] == 300
-    # the 32x32 view in 4 chunks of <= 300 rays; each chunk syncs twice, for the march's sample count and
+    # the 32x32 view: planning its chunks by sample count reads the march's total and the cuts once
+    # (render.plan_chunks), then 4 chunks of <= 300 rays each sync twice, for the march's sample count and
     # the gather of the kept samples (gridnerf/occupancy.py), and nothing else does
-    assert res["syncs"] == ["host sync: __int__", "host sync: nonzero"] * 4 and res["syncs_per_view"] == 8
+    plan = ["host sync: __int__", "host sync: tolist"]
+    assert res["syncs"] == plan + ["host sync: __int__", "host sync: nonzero"] * 4 and res["syncs_per_view"] == 10
     assert math.isfinite(res["ms_per_view"]) and res["ms_per_view"] > 0
     assert "_Trilinear" in res["table"] and "_Composite" in res["table"]

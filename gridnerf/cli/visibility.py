@@ -259,11 +259,13 @@ def cmd_relight(args) -> int:
     from .runs import view_bar
 
     bar = view_bar(n, f"relight {args.split}")
-    for i in range(n):
-        # numbered as `gridnerf render` numbers its views: dataset names are paths ("./test/r_0")
-        write_png(f"{args.split}_{i:03d}", render(i, light))
-        bar.update(1)
-    bar.close()
+    try:
+        for i in range(n):
+            # numbered as `gridnerf render` numbers its views: dataset names are paths ("./test/r_0")
+            write_png(f"{args.split}_{i:03d}", render(i, light))
+            bar.update(1)
+    finally:
+        bar.close()  # before any error line: it must start a line of its own
     print(f"relit {n} {args.split} views under {args.light} ({args.visibility} visibility) -> {out_dir}")
     return 0
 
