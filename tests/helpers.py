@@ -133,3 +133,20 @@ def cpu_synchronising_calls(fn, device) -> list[str]:
     with HostSyncGuard(found):
         fn()
     return found
+
+
+def tiny_config(**overrides):
+    """A 20^3 field, 256 rays a step, no occupancy grid, on the CPU. Overrides: `section__key=value`, or a
+    bare `key=value` for a [train] key."""
+    from gridnerf.config import Config
+
+    cfg = Config()
+    cfg.field.resolution = 20
+    cfg.render.step_divisions = 64
+    cfg.train.batch_rays = 256
+    cfg.train.device = "cpu"
+    cfg.occupancy.enabled = False
+    for key, value in overrides.items():
+        section, name = key.split("__") if "__" in key else ("train", key)
+        setattr(getattr(cfg, section), name, value)
+    return cfg

@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from gridnerf.config import Config
+from helpers import tiny_config
 from gridnerf.data import load_dataset, load_nerfstudio
 from gridnerf.data.colmap import ColmapCamera, ColmapImage, ColmapPoints, write_cameras, write_points3d
 from gridnerf.data.llff import LlffScene
@@ -241,17 +242,6 @@ def test_covering_pinhole_sees_every_pixel():
 # ----------------------------------------------------------------------------------------------- trainer
 
 
-def tiny_config(**sections) -> Config:
-    cfg = Config()
-    cfg.field.resolution = 20
-    cfg.render.step_divisions = 64
-    cfg.train.batch_rays = 256
-    cfg.train.device = "cpu"
-    cfg.occupancy.enabled = False
-    for key, value in sections.items():
-        section, name = key.split("__")
-        setattr(getattr(cfg, section), name, value)
-    return cfg
 
 
 def test_trainer_batches_and_views_use_the_lens(tmp_path):

@@ -1,7 +1,7 @@
 """Training-loss terms: the sampled total-variation penalty (train.tv_weight) and random backgrounds."""
 import torch
 
-from gridnerf.config import Config
+from helpers import tiny_config
 from gridnerf.scenes.procedural import make_procedural_scene
 from gridnerf.field import grid_tv
 from gridnerf.train import Trainer
@@ -25,17 +25,6 @@ def full_tv(grid):
     return sum(float((grid.diff(dim=a) ** 2).mean()) for a in range(3))
 
 
-def tiny_config(**train):
-    """A 20^3 field, 256 rays a step, no occupancy grid, on the CPU; `train` overrides [train] keys."""
-    cfg = Config()
-    cfg.field.resolution = 20
-    cfg.render.step_divisions = 64
-    cfg.train.batch_rays = 256
-    cfg.train.device = "cpu"
-    cfg.occupancy.enabled = False
-    for k, v in train.items():
-        setattr(cfg.train, k, v)
-    return cfg
 
 
 def test_tv_weight_smooths_the_trained_grid():
