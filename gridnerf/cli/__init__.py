@@ -9,7 +9,7 @@ A command's run locks (report.hold) are released when it ends, and what a failed
 
 Modules: parser (argparse, plugin registration), report (exit statuses, error lines), runs (what the
 commands share: load_run, write_video, threads), one per command group: train (+ ranks: --nproc),
-render (eval, render), export, visibility (distill, relight), bench.
+render (eval, render), export, visibility (distill, relight), bench, captures (import colmap, process).
 """
 from __future__ import annotations
 

@@ -23,6 +23,7 @@ PLUGINS: list[tuple[str, str]] = [
     ("distill relight", "gridnerf.cli.visibility"),
     ("view", "gridnerf.cli.view"),
     ("config", "gridnerf.cli.config"),
+    ("import process", "gridnerf.cli.captures"),
 ]
 
 # register(subparsers, common) of the built-in commands, in --help's order
@@ -61,10 +62,19 @@ def register_plugins(sub, common) -> None:
         if register is None:
             continue
         register(sub)
-        for p in sub.choices.values():  # plugins take the common options after their command too
+        for p in _parsers(sub):  # plugins take the common options after their command too
             for action in common._actions:  # what parents=[common] does
                 if not any(o in p._option_string_actions for o in action.option_strings):
                     p._add_action(action)
+
+
+def _parsers(sub):
+    """Every parser under the subparsers action sub, those of nested subcommands (`import colmap`) too."""
+    for p in sub.choices.values():
+        yield p
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                yield from _parsers(action)
 
 
 def _stub(sub, names: str, module: str, error: Exception) -> None:

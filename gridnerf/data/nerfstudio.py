@@ -8,7 +8,9 @@ Conventions chosen here:
 - The box is instant-ngp's: the unit cube [0, 1]^3 inflated about its centre 0.5 to side aabb_scale
   (default 1). With scale/offset in the file that is the box itself; without them it is that box mapped
   back through instant-ngp's default scale/offset, i.e. centred at 0 with half-side 0.5 * aabb_scale / 0.33
-  (about 1.5 for aabb_scale 1, like the Blender box).
+  (about 1.5 for aabb_scale 1, like the Blender box). A top-level "aabb" [[xmin, ymin, zmin], [xmax, ymax,
+  zmax]] (gridnerf's own key, written by `gridnerf import colmap` and `process`; in the world frame of the
+  poses as loaded) is the box instead.
 - Intrinsics fl_x, fl_y, cx, cy, w, h are read per frame, falling back to the top level; fl_x may come
   from camera_angle_x (fl_y from camera_angle_y, else fl_y = fl_x); cx, cy default to the image centre;
   w, h default to the image size and must match it when given.
@@ -115,6 +117,17 @@ def _scale_offset(meta: dict, path: Path):
     return scale, torch.tensor([_number(v, "offset", path, "top level") for v in offset])
 
 
+def _file_box(box, path: Path) -> list[list[float]]:
+    """The file's "aabb" as [[xmin, ymin, zmin], [xmax, ymax, zmax]] floats, else DataError."""
+    ok = isinstance(box, list) and len(box) == 2 and all(isinstance(r, list) and len(r) == 3 for r in box)
+    if not ok:
+        raise data_error(path, f"'aabb' must be [[xmin, ymin, zmin], [xmax, ymax, zmax]], not {box!r}")
+    out = [[_number(v, "aabb", path, "top level") for v in r] for r in box]
+    if not all(lo < hi for lo, hi in zip(*out)):
+        raise data_error(path, f"'aabb' needs min < max on every axis, got {out}")
+    return out
+
+
 def _split_indices(meta: dict, keys: list[str], root: Path, path: Path, test_every: int) -> dict:
     """{'train': [...], 'test': [...], and 'val' when listed}: indices into frames sorted by file_path."""
     present = [s for s in ("train", "test", "val") if f"{s}_filenames" in meta]
@@ -208,7 +221,9 @@ def load_nerfstudio(source, *, root=None, origin=None, background: str = "white"
 
     splits = _split_indices(meta, keys, root, path, test_every)
     a = positive_number(meta.get("aabb_scale", 1), "aabb_scale", path)
-    if transform is None:
+    if "aabb" in meta:
+        default_box = _file_box(meta["aabb"], path)
+    elif transform is None:
         default_box = ((-0.5 * a / NGP_SCALE,) * 3, (0.5 * a / NGP_SCALE,) * 3)
     else:
         default_box = ((0.5 - 0.5 * a,) * 3, (0.5 + 0.5 * a,) * 3)
