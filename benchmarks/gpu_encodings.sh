@@ -4,9 +4,14 @@
 # PARTS (default "tests dense multires"):
 #   tests     the cuda kernel tests, the hash grid's and the distortion's included
 #   dense     gridnerf bench, preset lego (dense 256^3 x 16 grid)
+#   tune      benchmarks/sweep.py on lego_multires: TUNE_VARIANTS (NAME:K=V;K=V ...), a step profile of the
+#             first (TUNE_PROFILE steps, default 20), SWEEP budgets TUNE_BUDGETS (default 10,20,60) on
+#             TUNE_VIEWS test views (default 25); the winner's overrides go to /tmp/best_multires.txt
 #   multires  gridnerf bench, preset lego_multires (hash grid), MULTIRES_SETS adds --set overrides
+#             (MULTIRES_SETS=best: the tune part's winner)
+#   mlp       the fused tile MLP against cuBLAS (benchmarks/mlp_bench.py)
 #   peer      torch-ngp beside it (needs .gpu/peer carried: ../shared/tools/peer/README.md)
-# BUDGETS (default 10,20,60), EVAL_VIEWS (default 0 = all 200), RENDER_VIEWS (default 0 = all).
+# BUDGETS (default 10,20,60), REPEATS (default 3), EVAL_VIEWS (default 0 = all 200), RENDER_VIEWS (default 0 = all).
 # Each part has its own time limit (PART_S, default 280 s) so a cut call still returns what ran.
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 PYTHONSAFEPATH=1
@@ -28,13 +33,32 @@ for part in $PARTS; do
       timeout "$PART_S" python3 -P -m pytest -q -k cuda -p no:cacheprovider tests/test_kernels.py tests/test_render.py \
         tests/test_march.py tests/test_occupancy.py tests/test_visibility.py tests/test_encoding.py \
         tests/test_hashgrid.py tests/test_distortion.py tests/test_occupancy_rule.py tests/test_step_graph.py \
-        tests/test_grid_adam.py tests/test_fit_box.py 2>&1 | tee "$OUT/tests_cuda.log" | tail -6
+        tests/test_grid_adam.py tests/test_fit_box.py tests/test_mlp.py 2>&1 | tee "$OUT/tests_cuda.log" | tail -6
+      ;;
+    tune)
+      variants=()
+      set -f  # no globbing of list values such as field.upsample_steps=[1350,2700]
+      for v in ${TUNE_VARIANTS:-base:}; do variants+=(--variant "$v"); done
+      set +f
+      timeout "$PART_S" python3 -P benchmarks/sweep.py --data /tmp/lego_400 --config lego_multires \
+        --budgets "${TUNE_BUDGETS:-10,20,60}" --eval-views "${TUNE_VIEWS:-25}" --profile "${TUNE_PROFILE:-20}" \
+        "${variants[@]}" --out "$OUT/tune.json" 2>&1 | tee "$OUT/tune.log" | grep -v Warning | grep "^\[" | cut -c1-300
+      python3 -P benchmarks/sweep.py --best "$OUT/tune.json" | sed 's/--set //g' > /tmp/best_multires.txt || true
+      echo "best: $(cat /tmp/best_multires.txt)"
+      ;;
+    mlp)
+      timeout "$PART_S" python3 -P benchmarks/mlp_bench.py --out "$OUT/mlp_bench.json" 2>&1 | tee "$OUT/mlp_bench.log" | tail -14
       ;;
     dense|multires)
       preset=lego; sets=()
-      if [ "$part" = multires ]; then preset=lego_multires; for s in ${MULTIRES_SETS:-}; do sets+=(--set "$s"); done; fi
+      if [ "$part" = multires ]; then
+        preset=lego_multires
+        msets=${MULTIRES_SETS:-}
+        if [ "$msets" = best ]; then msets=$(cat /tmp/best_multires.txt 2>/dev/null || true); fi
+        set -f; for s in $msets; do sets+=(--set "$s"); done; set +f
+      fi
       timeout "$PART_S" python3 -P -m gridnerf bench --data /tmp/lego_400 --config "$preset" --device cuda \
-        --budgets "$BUDGETS" --eval-views "$EVAL_VIEWS" --render-views "$RENDER_VIEWS" --repeats 3 \
+        --budgets "$BUDGETS" --eval-views "$EVAL_VIEWS" --render-views "$RENDER_VIEWS" --repeats "${REPEATS:-3}" \
         "${sets[@]}" --out "$OUT/$part" 2>&1 | tee "$OUT/bench_$part.log" | tail -4
       python3 - "$OUT/$part/bench.json" <<'PY' || true
 import json, sys
