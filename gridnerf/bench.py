@@ -86,8 +86,10 @@ def time_render(trainer, split_name: str = "test", mode: str = "accelerated", ma
             img, out = trainer.render_view(split, i)
             return img, out.samples_per_ray
         o, d = view_rays(cams, i, dev, getattr(trainer, "direction_cache", None))
-        out = render_rays_dense(field, o, d, trainer.aabb, trainer.eval_step_size, trainer.background,
-                                chunk=trainer.cfg.render.chunk)
+        space = trainer.space  # scene.space: the oracle samples the same space
+        out = space.render(lambda o2, d2: render_rays_dense(field, o2, d2, trainer.aabb, trainer.eval_step_size,
+                                                            trainer.background, chunk=trainer.cfg.render.chunk,
+                                                            space=space.sampling), o, d)
         return out.rgb.reshape(cams.height, cams.width, 3), out.samples_per_ray
 
     render(0)  # warm-up: kernel loading and allocator growth stay out of the timing

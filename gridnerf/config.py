@@ -22,6 +22,12 @@ class SceneConfig:
     n_train: int = 48                # views of built-in scenes
     n_test: int = 8                  # held-out views of built-in scenes (the test split)
     max_images: int = 0              # 0 = all; otherwise evenly spaced per split (quick runs)
+    # space: where the field lives (gridnerf/spaces.py). "box": the linear scene box; "ndc": NeRF's normalised
+    # device coordinates of forward-facing captures (LLFF; needs near bounds, every camera looking down -z);
+    # "contract": unbounded 360 captures, mip-NeRF 360's contraction of (x - center) / radius into [-2, 2]^3
+    space: str = "box"               # box | ndc | contract
+    center: list[float] = dataclasses.field(default_factory=list)  # contract: world point at the origin ([] = mean camera centre)
+    radius: float = 0.0              # contract: world length of one normalised unit (0 = farthest camera from center)
 
 
 @dataclass
@@ -63,6 +69,11 @@ class RenderConfig:
     mlp_dtype: str = "float32"       # rendering's decoder MLPs: float32 | float16 | bfloat16 (autocast)
     chunk: int = 1 << 15             # rays per chunk at evaluation
     chunk_samples: int = 1 << 20     # marched samples per evaluation chunk at most: its memory (~0.6-0.9 KB a sample)
+    # scene.space = "contract" only, in normalised units (gridnerf/contraction.py): steps of the unit cube's
+    # sqrt(3) * 2 / step_divisions up to t_lin, then growing in proportion to the distance, from near to far
+    t_lin: float = 0.0               # contract: constant steps up to this distance (0 = farthest camera + 1)
+    near: float = 0.05               # contract: samples start this far from the camera
+    far: float = 1000.0              # contract: and end this far
 
 
 @dataclass

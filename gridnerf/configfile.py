@@ -380,6 +380,12 @@ RULES: dict[str, tuple] = {
     "scene.n_train": (_ge1, ">= 1"),
     "scene.n_test": (_ge1, ">= 1"),
     "scene.max_images": (_ge0, ">= 0 (0 = all)"),
+    "scene.space": (lambda v: v in ("box", "ndc", "contract"), "'box', 'ndc' or 'contract'"),
+    "scene.center": (lambda v: len(v) in (0, 3) and all(math.isfinite(c) for c in v), "[] (auto) or [x, y, z]"),
+    "scene.radius": (_ge0, ">= 0 (0 = auto)"),
+    "render.t_lin": (_ge0, ">= 0 (0 = auto)"),
+    "render.near": (_ge0, ">= 0"),
+    "render.far": (_gt0, "> 0 (and above render.near)"),
     "field.resolution": (_ge2, ">= 2"),
     "field.initial_resolution": (lambda v: v == 0 or v >= 2, "0 (off) or >= 2"),
     "field.upsample_steps": (lambda v: all(s > 0 for s in v) and len(set(v)) == len(v),
@@ -483,6 +489,9 @@ def validate(cfg: Config, where: str = "") -> None:
         if cfg.train.tv_weight > 0:
             raise ConfigError(f"{prefix}'train.tv_weight' needs 'field.encoding' = 'dense' (a hash table has "
                               "no neighbouring vertices)")
+    if cfg.render.far <= cfg.render.near:
+        raise ConfigError(f"{prefix}'render.far' ({cfg.render.far:g}) must be above 'render.near' "
+                          f"({cfg.render.near:g})")
     if cfg.method.name == "nerf":
         _validate_nerf(cfg, prefix)
     if fc.initial_resolution and fc.initial_resolution > fc.resolution:

@@ -14,8 +14,9 @@ import torch
 from torch import nn
 
 from .occupancy_rule import DEFAULT_THRESHOLD, density_threshold
-from .ops import build_bitfield, decayed_max, level_table, march, march_counts, scatter_max
-from .rays import project, ray_aabb_intersect
+from .marching import BoxMarch
+from .ops import build_bitfield, decayed_max, level_table, scatter_max
+from .rays import project
 from .sampling import optical_depth_before, transmittance_before
 from .twins import build_bitfield_torch, unpack_bits_torch
 from .types import as_resolution
@@ -38,13 +39,16 @@ class OccupancyGrid(nn.Module):
 
     sample() with grad enabled (training) fills a fixed buffer of `capacity` slots with no host sync;
     without grad (rendering) it returns exactly the samples, minus those behind transmittance < early_stop_eps.
+    `marcher` (gridnerf.marching) is how it marches: the linear box (default) or contracted space.
     """
 
     def __init__(self, aabb: torch.Tensor, resolution=128, levels: int = 4, step: float | None = None,
                  update_every: int = 16, warmup_steps: int = 256, decay: float = 0.95,
                  threshold: float = DEFAULT_THRESHOLD, tighten_box: bool = False, max_samples: int = 1 << 18,
-                 early_stop_eps: float = 1e-4, seed: int = 0, tighten_step: int = 0, round_samples: int = 0):
+                 early_stop_eps: float = 1e-4, seed: int = 0, tighten_step: int = 0, round_samples: int = 0,
+                 marcher=None):
         super().__init__()
+        self.marcher = marcher if marcher is not None else BoxMarch()
         aabb = aabb.detach().float().clone()
         res = as_resolution(resolution)
         self.step = step if step is not None else math.sqrt(3.0) * float((aabb[1] - aabb[0]).max()) / 1024
@@ -80,11 +84,11 @@ class OccupancyGrid(nn.Module):
 
     @classmethod
     def from_config(cls, cfg, aabb: torch.Tensor, step: float, early_stop_eps: float = 1e-4, seed: int = 0,
-                    round_samples: int = 0):
+                    round_samples: int = 0, marcher=None):
         """From an OccupancyConfig; `step` is the marching step the threshold refers to."""
         return cls(aabb, cfg.resolution, cfg.levels, step, cfg.update_every, cfg.warmup_steps, cfg.decay,
                    cfg.threshold, cfg.tighten_box, cfg.max_samples, early_stop_eps, seed, cfg.tighten_step,
-                   round_samples)
+                   round_samples, marcher)
 
     @property
     def resolution(self) -> tuple[int, int, int]:
@@ -267,14 +271,14 @@ class OccupancyGrid(nn.Module):
         transmittance < early_stop_eps (field.density evaluated on every marched sample) are dropped.
         """
         if torch.is_grad_enabled():
-            ray_idx, t0, t1, self.demand = march(rays_o, rays_d, self.aabb.to(rays_o), self.bitfield, self.levels,
-                                                 step, self.capacity)
+            ray_idx, t0, t1, self.demand = self.marcher.march(rays_o, rays_d, self.aabb.to(rays_o), self.bitfield,
+                                                              self.levels, step, self.capacity)
             return ray_idx, t0, t1
         return self._render_samples(field, rays_o, rays_d, step, decode=False)[:3]
 
     def sample_counts(self, rays_o: torch.Tensor, rays_d: torch.Tensor, step: float) -> torch.Tensor:
         """Samples a rendering march gives each ray (before early termination) -> [R] int32, no host sync."""
-        return march_counts(rays_o, rays_d, self.aabb.to(rays_o), self.bitfield, self.levels, step)
+        return self.marcher.counts(rays_o, rays_d, self.aabb.to(rays_o), self.bitfield, self.levels, step)
 
     def sample_decoded(self, field, rays_o: torch.Tensor, rays_d: torch.Tensor, step: float):
         """Rendering only (no grad): sample()'s exact samples plus the field's decoding of them,
@@ -288,13 +292,13 @@ class OccupancyGrid(nn.Module):
             ray_idx, t0, t1, sigma, geo, marched = self._render_rounds(field, rays_o, rays_d, step, decode)
             self._count(rays_o, rays_d, step, marched, t0.shape[0])
             return ray_idx, t0, t1, sigma, geo
-        ray_idx, t0, t1, _ = march(rays_o, rays_d, self.aabb.to(rays_o), self.bitfield, self.levels, step)
+        ray_idx, t0, t1, _ = self.marcher.march(rays_o, rays_d, self.aabb.to(rays_o), self.bitfield, self.levels, step)
         marched = t0.shape[0]
         sigma = geo = None
         if decode or (self.early_stop_eps > 0 and marched):
             mid = 0.5 * (t0 + t1)
             idx = ray_idx.long()
-            x = rays_o[idx] + mid[:, None] * rays_d[idx]
+            x = self.marcher.points(rays_o[idx], rays_d[idx], mid)
             if decode:
                 sigma, geo = field.decode(x)
             else:
@@ -325,10 +329,10 @@ class OccupancyGrid(nn.Module):
         parts, marched, limit = [], 0, self.round_samples
         while live.shape[0]:
             o, d = rays_o[live], rays_d[live]
-            idx, t0, t1, _, resume = march(o, d, aabb, self.bitfield, self.levels, step, k_from=k_from, limit=limit,
-                                           with_resume=True)
+            idx, t0, t1, _, resume = self.marcher.march(o, d, aabb, self.bitfield, self.levels, step, k_from=k_from,
+                                                        limit=limit, with_resume=True)
             marched += t0.shape[0]
-            x = o[idx.long()] + (0.5 * (t0 + t1))[:, None] * d[idx.long()]
+            x = self.marcher.points(o[idx.long()], d[idx.long()], 0.5 * (t0 + t1))
             sigma, geo = field.decode(x) if decode else (field.density(x), None)
             before, total = optical_depth_before(sigma.to(t0.dtype), t0, t1, idx, live.shape[0])
             kept = (torch.exp(-(optical[idx.long()] + before)) >= self.early_stop_eps).nonzero().squeeze(1)
@@ -346,8 +350,7 @@ class OccupancyGrid(nn.Module):
     def _count(self, rays_o, rays_d, step: float, marched: int, rendered: int) -> None:
         """Add a rendering chunk to the sample counters (when reset_stats() started them)."""
         if self._stats is not None:
-            near, far = ray_aabb_intersect(rays_o, rays_d, self.scene_aabb.to(rays_o))
-            box = torch.where(far > near, torch.ceil(far / step - 0.5) - torch.ceil(near / step - 0.5), 0.0).sum()
+            box = self.marcher.dense_samples(rays_o, rays_d, self.scene_aabb, step)
             self._stats["rays"] += rays_o.shape[0]
             self._stats["box_samples"] = self._stats["box_samples"] + box  # a device sum: read in sample_stats()
             self._stats["marched_samples"] += marched

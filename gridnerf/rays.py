@@ -69,3 +69,19 @@ def unit_directions(dirs: torch.Tensor) -> torch.Tensor:
     """
     norm = torch.linalg.norm(dirs, dim=-1, keepdim=True)
     return dirs / torch.where(norm > 0, norm, torch.ones_like(norm))
+
+
+def ndc_rays(rays_o: torch.Tensor, rays_d: torch.Tensor, fx: float, fy: float, width: int, height: int,
+             near: float):
+    """NeRF's normalised device coordinates for forward-facing scenes (cameras looking down -z): rays [R, 3]
+    -> NDC origins, directions [R, 3] (not unit). Each origin first moves along its ray to the plane
+    z = -near; the frustum of a camera at the origin with focal fx, fy and size width x height then maps
+    to [-1, 1]^3, z = -near to -1 and z = -inf to +1, reached at NDC t = 1. Needs d_z < 0."""
+    t = -(near + rays_o[:, 2]) / rays_d[:, 2]
+    o = rays_o + t[:, None] * rays_d
+    ox, oy, oz = o.unbind(-1)
+    dx, dy, dz = rays_d.unbind(-1)
+    ax, ay = -2.0 * fx / width, -2.0 * fy / height
+    o_ndc = torch.stack([ax * ox / oz, ay * oy / oz, 1.0 + 2.0 * near / oz], -1)
+    d_ndc = torch.stack([ax * (dx / dz - ox / oz), ay * (dy / dz - oy / oz), -2.0 * near / oz], -1)
+    return o_ndc, d_ndc

@@ -16,7 +16,7 @@ from .types import RenderOutput
 
 
 def render_rays_dense(field, rays_o, rays_d, aabb, step: float, background=None, chunk: int = 1 << 16,
-                      max_samples: int = 1 << 22):
+                      max_samples: int = 1 << 22, space=None):
     """The oracle renderer: march every ray across the whole box at a fixed step, no skipping.
 
     field: anything with query(x [N,3], d [N,3]) -> (sigma [N], rgb [N,3]);
@@ -25,18 +25,24 @@ def render_rays_dense(field, rays_o, rays_d, aabb, step: float, background=None,
     Chunks hold at most `chunk` rays and about `max_samples` sample slots (a 400x400 view of a
     1024-step box is ~10^8 samples: its field query would not fit in GPU memory at once); the
     samples lie on one t grid, so the chunking does not change the result.
+    space: None (the linear box) or a gridnerf.contraction.Contraction: then every ray takes every sample of
+    its t grid and the field is queried at contract(o + t d) (aabb unused), the march's rule without skipping.
     """
     rays_d = unit_directions(rays_d)
     if rays_o.shape[0]:
-        near, far = ray_aabb_intersect(rays_o, rays_d, aabb.to(rays_o))
-        slots = max(1, math.ceil(float((far - near).max()) / step)) + 3  # as uniform_samples counts them
+        if space is None:
+            near, far = ray_aabb_intersect(rays_o, rays_d, aabb.to(rays_o))
+            slots = max(1, math.ceil(float((far - near).max()) / step)) + 3  # as uniform_samples counts them
+        else:
+            slots = space.samples_per_ray(step)
         chunk = max(1, min(chunk, max_samples // slots))
     outs = []
     for s in range(0, rays_o.shape[0], chunk):
         o, d = rays_o[s:s + chunk], rays_d[s:s + chunk]
-        ray_idx, t0, t1 = live_samples(*uniform_samples(o, d, aabb.to(o), step))
+        dense = uniform_samples(o, d, aabb.to(o), step) if space is None else space.samples(o, d, step)
+        ray_idx, t0, t1 = live_samples(*dense)
         mid = 0.5 * (t0 + t1)
-        x = o[ray_idx] + mid[:, None] * d[ray_idx]
+        x = o[ray_idx] + mid[:, None] * d[ray_idx] if space is None else space.points(o[ray_idx], d[ray_idx], mid)
         sigma, rgb = field.query(x, d[ray_idx])
         bg = None
         if background is not None:

@@ -70,3 +70,41 @@ def optical_depth_before(sigma, t_start, t_end, ray_indices, n_rays: int):
 def transmittance_before(sigma, t_start, t_end, ray_indices, n_rays: int) -> torch.Tensor:
     """Transmittance [S] in front of each packed sample (exclusive per ray), by the composite's tau rule."""
     return torch.exp(-optical_depth_before(sigma, t_start, t_end, ray_indices, n_rays)[0])
+
+
+def contract_t_grid(step: float, t_lin: float, near: float, far: float, dtype=torch.float32, device="cpu"):
+    """The t grid of contracted space (scene.space = contract) -> boundaries T [K + 1] in dtype.
+
+    T(u) = u step for u step <= t_lin, t_lin exp(u step / t_lin - 1) beyond: constant steps up to t_lin,
+    then steps growing in proportion to the distance (instant-ngp's cone stepping in closed form; T and its
+    slope are continuous at t_lin). Sample k is [T(k), T(k + 1)]; the grid keeps the k whose midpoint
+    0.5 (T(k) + T(k + 1)), in float64, lies in [near, far). One table serves the march, its twin and the
+    dense reference, so all three sample the very same intervals."""
+    if not (step > 0 and t_lin > 0 and 0 <= near < far and math.isfinite(far)):
+        raise ValueError(f"contract t grid needs step, t_lin > 0 and 0 <= near < far < inf, got step={step}, "
+                         f"t_lin={t_lin}, near={near}, far={far}")
+    u_far = far / step if far <= t_lin else t_lin / step * (1.0 + math.log(far / t_lin))
+    u = torch.arange(int(math.ceil(u_far)) + 3, dtype=torch.float64)
+    t = u * step
+    bounds = torch.where(t <= t_lin, t, t_lin * torch.exp(t / t_lin - 1.0))
+    mid = 0.5 * (bounds[:-1] + bounds[1:])
+    kept = ((mid >= near) & (mid < far)).nonzero().squeeze(1)
+    if kept.numel() == 0:
+        raise ValueError(f"contract t grid: no sample between near={near} and far={far} at step {step}")
+    grid = bounds[int(kept[0]):int(kept[-1]) + 2].to(dtype)
+    if not bool((grid[1:] > grid[:-1]).all()):
+        raise ValueError(f"contract t grid: step {step} is too fine for {dtype} at distance {far}")
+    return grid.to(device)
+
+
+def contract_samples(rays_o: torch.Tensor, rays_d: torch.Tensor, t_grid: torch.Tensor):
+    """Every ray's samples of the t grid [K + 1], packed (ray_indices [R*K], t_start, t_end), sorted by ray.
+    Rays with a non-finite origin or direction, or a zero direction, get dead slots (t_start = t_end = 0),
+    as the march gives them no sample."""
+    n, k = rays_o.shape[0], t_grid.shape[0] - 1
+    t_grid = t_grid.to(rays_o)
+    ok = torch.isfinite(rays_o).all(-1) & torch.isfinite(rays_d).all(-1) & (rays_d.abs().amax(-1) > 0)
+    t0 = torch.where(ok[:, None], t_grid[None, :-1], 0.0)
+    t1 = torch.where(ok[:, None], t_grid[None, 1:], 0.0)
+    ray_indices = torch.arange(n, device=rays_o.device).repeat_interleave(k)
+    return ray_indices, t0.reshape(-1), t1.reshape(-1)

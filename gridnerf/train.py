@@ -14,12 +14,13 @@ from .errors import DivergedError, GridNerfError
 
 from .data.types import SceneData, Split
 from .distortion import CameraRays, DirectionCache, view_rays
-from .field import default_step, grid_tv
+from .field import grid_tv
 from .field_multires import field_from_config
 from .nerf import NerfField, NerfMethod
 from .metrics import psnr, ssim
 from .occupancy import OccupancyGrid, SampleBudget
 from .render import render_rays
+from .spaces import space_from_config
 from .types import RenderOutput
 from .grid_adam import MaskedGridAdam
 from .step_graph import GraphedStep, StepGraph, unsupported_reason
@@ -71,7 +72,8 @@ class Trainer:
         self.device = resolve_device(cfg.train.device)
         torch.manual_seed(cfg.train.seed)
         self.scene = scene if scene is not None else scene_from_config(cfg, self.device)
-        self.aabb = self.scene.aabb.to(self.device).float()
+        self.space = space_from_config(cfg, self.scene, self.device)  # scene.space: how rays reach the field
+        self.aabb = self.space.aabb  # the field's box (in its space)
         self.background = self.scene.background.to(self.device).float()
         train = self.scene.train
         self.images = train.images.to(self.device)
@@ -97,14 +99,15 @@ class Trainer:
         self.field = (NerfField(self.aabb, cfg.method, fc.resolution) if cfg.method.name == "nerf" else
                       field_from_config(fc, self.aabb, self.resolution_schedule[0][1])).to(self.device)
         rc = cfg.render
-        self.eval_step_size = default_step(self.aabb, rc.step_divisions)
-        self.train_step_size = default_step(self.aabb, rc.train_step_divisions or rc.step_divisions)
+        self.eval_step_size = self.space.step(rc.step_divisions)
+        self.train_step_size = self.space.step(rc.train_step_divisions or rc.step_divisions)
         self.estimator = self.budget = None
         if cfg.occupancy.enabled:
             self.estimator = OccupancyGrid.from_config(cfg.occupancy, self.aabb, self.eval_step_size,
                                                        rc.early_stop_eps, cfg.train.seed,
-                                                       rc.round_samples).to(self.device)
-            cover = self.rays.covering_pinhole()  # pinhole cameras seeing at least what the lenses see
+                                                       rc.round_samples, self.space.marcher()).to(self.device)
+            # pinhole cameras seeing at least what the lenses see (cells are world boxes only in "box")
+            cover = self.rays.covering_pinhole() if self.space.name == "box" else None
             if cover is not None:
                 self.estimator.mark_invisible(self.c2w, *cover)
             self.budget = SampleBudget(cfg.occupancy.max_samples, cfg.train.batch_rays)
@@ -280,6 +283,7 @@ class Trainer:
         """The device work of one step, which a CUDA graph can replay: a batch of n_rays rays, render, loss,
         backward, the guarded optimiser step. -> (rays_o, rays_d [n, 3], RenderOutput, loss (detached))."""
         o, d, target, background = self.sample_batch(n_rays)
+        o, d = self.space.map_rays(o, d)  # the field's space ("box": the same tensors)
         if self.cfg.render.train_jitter:
             # Samples lie at whole steps from the origin: moving it back by a random fraction of a step
             # (per ray, along the unit direction) shifts them in space, so the field never fits one fixed
@@ -380,11 +384,11 @@ class Trainer:
         cams = split.cameras
         o, d = view_rays(cams, i, self.device, self.direction_cache)
         self.field.eval()
-        out = self.render_batch(o, d, self.background, train=False)
+        out = self.space.render(lambda o2, d2: self.render_batch(o2, d2, self.background, train=False), o, d)
         return out.rgb.reshape(cams.height, cams.width, 3), out
 
     def render_batch(self, rays_o: torch.Tensor, rays_d: torch.Tensor, background, train: bool) -> RenderOutput:
-        """Rays [R, 3] -> RenderOutput by the method (the one seam between this loop and what is trained):
+        """Rays [R, 3] of the field's space (space.map_rays) -> RenderOutput (depth in that space) by the method (the one seam between this loop and what is trained):
         the grid marches through the occupancy estimator (render_rays; train: the training step size, one
         batch; else the evaluation step in chunks of at most render.chunk rays and ~render.chunk_samples
         samples, memory bounded on any device, at render.mlp_dtype); another method renders itself."""
@@ -392,10 +396,11 @@ class Trainer:
             return self.method.render(rays_o, rays_d, background, train)
         if train:
             return render_rays(self.field, rays_o, rays_d, self.aabb, self.train_step_size, background,
-                               self.estimator)
+                               self.estimator, space=self.space.sampling)
         rc = self.cfg.render
         return render_rays(self.field, rays_o, rays_d, self.aabb, self.eval_step_size, background, self.estimator,
-                           chunk=rc.chunk, mlp_dtype=rc.mlp_dtype, chunk_samples=rc.chunk_samples)
+                           chunk=rc.chunk, mlp_dtype=rc.mlp_dtype, chunk_samples=rc.chunk_samples,
+                           space=self.space.sampling)
 
     @torch.no_grad()
     def evaluate(self, split_name: str = "test", max_views: int = 0, with_ssim: bool = True,

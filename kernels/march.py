@@ -73,7 +73,7 @@ def first_sample(near: Any, step: Any):
 
 
 @wp.func
-def _cell_index(x: Any, lo: Any, inv_cell: Any, res: int):
+def cell_index(x: Any, lo: Any, inv_cell: Any, res: int):
     """Level-0 cell of a coordinate, clamped into the grid (same formula as the PyTorch twin)."""
     u = (x - lo) * inv_cell
     u = wp.min(wp.max(u, type(u)(0.0)), type(u)(float(res - 1)))
@@ -123,9 +123,9 @@ def next_sample(
         if tm >= far:
             searching = False
         else:
-            cx = _cell_index(o[0] + tm * d[0], lo[0], inv_cell[0], rx)
-            cy = _cell_index(o[1] + tm * d[1], lo[1], inv_cell[1], ry)
-            cz = _cell_index(o[2] + tm * d[2], lo[2], inv_cell[2], rz)
+            cx = cell_index(o[0] + tm * d[0], lo[0], inv_cell[0], rx)
+            cy = cell_index(o[1] + tm * d[1], lo[1], inv_cell[1], ry)
+            cz = cell_index(o[2] + tm * d[2], lo[2], inv_cell[2], rz)
             if bit_is_set(bits, levels[0, 3], (cx * ry + cy) * rz + cz):
                 result = k
                 searching = False
@@ -151,12 +151,12 @@ def next_sample(
 
 
 @wp.func
-def _ray(rays: wp.array2d(dtype=Any), r: int):
+def ray_at(rays: wp.array2d(dtype=Any), r: int):
     return wp.vector(rays[r, 0], rays[r, 1], rays[r, 2])
 
 
 @wp.func
-def _grid_frame(aabb: wp.array2d(dtype=Any), levels: wp.array2d(dtype=wp.int32)):
+def grid_frame(aabb: wp.array2d(dtype=Any), levels: wp.array2d(dtype=wp.int32)):
     """(lo, hi, cell size, cells per unit length) of the level-0 grid, as 3-vectors."""
     lo = wp.vector(aabb[0, 0], aabb[0, 1], aabb[0, 2])
     hi = wp.vector(aabb[1, 0], aabb[1, 1], aabb[1, 2])
@@ -197,9 +197,9 @@ def march_count(
     """counts[r]: ray r's samples from k_from[r] on, at most `limit` (<= 0: all); resume[r] (when resume is
     not empty): the k of its first sample left out by the limit, -1 when none is left."""
     r = wp.tid()
-    o = _ray(rays_o, r)
-    d = _ray(rays_d, r)
-    lo, hi, cell, inv = _grid_frame(aabb, levels)
+    o = ray_at(rays_o, r)
+    d = ray_at(rays_d, r)
+    lo, hi, cell, inv = grid_frame(aabb, levels)
     near, far = ray_box(o, d, lo, hi)
     n = int(0)
     k = next_sample(first_of_ray(k_from, r, near, step), o, d, far, lo, cell, inv, step, bits, levels, n_levels)
@@ -231,9 +231,9 @@ def march_write(
     """Ray r writes its samples (march_count's: from k_from[r], at most `limit`) from slot offsets[r] on;
     slots at or past `capacity` are dropped."""
     r = wp.tid()
-    o = _ray(rays_o, r)
-    d = _ray(rays_d, r)
-    lo, hi, cell, inv = _grid_frame(aabb, levels)
+    o = ray_at(rays_o, r)
+    d = ray_at(rays_d, r)
+    lo, hi, cell, inv = grid_frame(aabb, levels)
     near, far = ray_box(o, d, lo, hi)
     s = offsets[r]
     end = capacity

@@ -240,7 +240,7 @@ def cmd_render(args) -> int:
         prefix, folder = "path", run.renders / "path"
     elif args.orbit:
         base = trainer.scene.test if len(trainer.scene.test) else trainer.scene.train
-        cams = orbit_cameras(base, trainer.aabb, args.frames or 60, args.elevation)
+        cams = orbit_cameras(base, trainer.space.world_aabb, args.frames or 60, args.elevation)
         import torch
 
         split = Split(torch.zeros(len(cams), 0, 0, 3), cams, [f"orbit_{i:03d}" for i in range(len(cams))])

@@ -150,7 +150,7 @@ def _scene_without_training_views(cfg):
     from ..scenes import SCENES
 
     sc = cfg.scene
-    if sc.source not in SCENES:
+    if sc.source not in SCENES or sc.space != "box":  # other spaces are fitted to the training cameras
         return None
     from ..scenes import load_scene
 

@@ -52,6 +52,13 @@ def _at_least(name: str, value, low) -> None:
         raise ConfigError(f"{name} must be >= {low}, not {value}")
 
 
+def _box_only(trainer, command: str) -> None:
+    """Visibility and relighting march a linear box: a run in NDC or contracted space is refused."""
+    if trainer.space.name != "box":
+        raise GridNerfError(f"gridnerf {command} needs a run with scene.space = 'box'; this one's is "
+                            f"{trainer.space.name!r}")
+
+
 def surface_rays(trainer, n: int):
     """n random training rays rendered with no background: (o, d [n, 3], depth, opacity [n])."""
     import torch
@@ -105,6 +112,7 @@ def cmd_distill(args) -> int:
         _at_least("--grid-resolution", args.grid_resolution, 2)
     run = RunDir(args.run)
     trainer = load_run(run, args.device, allow_non_finite=getattr(args, "allow_non_finite", False))
+    _box_only(trainer, "distill")
     vc = trainer.cfg.visibility
     if args.batch:
         vc = dataclasses.replace(vc, batch=args.batch)
@@ -211,6 +219,7 @@ def cmd_relight(args) -> int:
                             f"with [visibility] enabled = true), or relight with --visibility march")
     trainer = load_run(run, args.device, training_views=args.split == "train",
                        allow_non_finite=getattr(args, "allow_non_finite", False))
+    _box_only(trainer, "relight")
     field = trainer.field.eval()
     if args.visibility == "head":
         vis = head_visibility(load_head(head_path, trainer.aabb, trainer.device).eval())

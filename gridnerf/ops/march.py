@@ -33,6 +33,19 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
     resume = alloc_output((n,), rays_o, torch.int32) if with_resume else none
     if n:
         launch(march_kernels.march_count, n, head, [counts, resume], dev)
+    demand, capacity, offsets, ray_indices, t_start, t_end = packed_outputs(counts, rays_o, capacity)
+    if n:
+        launch(march_kernels.march_write, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
+    if with_resume:
+        return ray_indices, t_start, t_end, demand, resume
+    return ray_indices, t_start, t_end, demand
+
+
+def packed_outputs(counts: torch.Tensor, rays_o: torch.Tensor, capacity: int | None):
+    """The write pass's buffers for per-ray sample counts [R] int32 -> (demand [] int64, capacity, offsets [R]
+    int32, ray_indices [S] int32, t_start [S], t_end [S]). capacity None: S = the exact total (one host sync);
+    an int: S = capacity, no host sync, the slots left over owned by a dummy ray R with t_start = t_end = 0."""
+    n, dev, dt = rays_o.shape[0], rays_o.device, rays_o.dtype
     csum = torch.cumsum(counts, 0, dtype=torch.int64)
     demand = csum[-1] if n else torch.zeros((), dtype=torch.int64, device=dev)
     if capacity is None:
@@ -45,11 +58,7 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
         t_start = torch.zeros(capacity, dtype=dt, device=dev)
         t_end = torch.zeros(capacity, dtype=dt, device=dev)
     offsets = torch.clamp(csum - counts, max=capacity).to(torch.int32)
-    if n:
-        launch(march_kernels.march_write, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
-    if with_resume:
-        return ray_indices, t_start, t_end, demand, resume
-    return ray_indices, t_start, t_end, demand
+    return demand, capacity, offsets, ray_indices, t_start, t_end
 
 
 def march_counts(rays_o, rays_d, aabb, bitfield, levels, step: float) -> torch.Tensor:

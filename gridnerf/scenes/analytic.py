@@ -14,7 +14,7 @@ import torch
 
 from ..errors import DataError
 
-SCENES = ("spheres", "sphere")
+SCENES = ("spheres", "sphere", "unbounded")  # unbounded: a 360 scene with distant content (gridnerf/scenes/unbounded.py)
 
 _EPS2 = 1e-12  # keeps sqrt differentiable at exactly 0
 _LIGHT = (0.48, 0.6, 0.64)  # unit vector: view-dependent shading direction
@@ -23,7 +23,7 @@ GOLDEN = math.pi * (3.0 - math.sqrt(5.0))  # golden angle (radians)
 
 @dataclass(frozen=True)
 class Primitive:
-    kind: str  # "sphere" | "box" | "torus"
+    kind: str  # "sphere" | "box" | "torus" | "shell" (everything beyond radius size[0] from centre)
     centre: tuple[float, float, float]
     size: tuple[float, ...]  # sphere (r,), box half-extents (hx, hy, hz), torus (R, r) in its local xz plane
     colour: tuple[float, float, float]
@@ -39,6 +39,8 @@ def _sdf(p: Primitive, x: tuple[torch.Tensor, ...]) -> torch.Tensor:
         q = [qi.abs() - hi for qi, hi in zip(q, p.size)]
         outside = torch.sqrt(sum(qi.clamp(min=0.0) ** 2 for qi in q) + _EPS2)
         return outside + torch.maximum(torch.maximum(q[0], q[1]), q[2]).clamp(max=0.0)
+    if p.kind == "shell":
+        return p.size[0] - torch.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + _EPS2)
     c, s = math.cos(p.tilt), math.sin(p.tilt)
     y = c * q[1] - s * q[2]
     z = s * q[1] + c * q[2]
@@ -100,7 +102,51 @@ def analytic_field(name: str = "spheres") -> AnalyticScene:
             Primitive("box", (0.1, 0.0, -0.5), (0.45, 0.45, 0.08), (0.7, 0.7, 0.72)),
             Primitive("torus", (0.0, 0.0, 0.0), (0.7, 0.05), (0.85, 0.4, 0.85), tilt=0.5),
         ], peak=60.0, edge=0.02)
+    if name == "unbounded":
+        return unbounded_field()
     raise DataError(f"unknown built-in scene {name!r}; choose one of {', '.join(SCENES)}")
+
+
+class UnboundedField(AnalyticScene):
+    """An AnalyticScene with an edge width a primitive (near objects sharp, distant ones wide enough for the
+    growing steps of contracted space) whose last primitive, a shell, is textured by direction: a ground /
+    sky gradient under a smooth chequer of azimuth and elevation."""
+
+    def __init__(self, primitives: list[Primitive], peak: float, edges: list[float], view_strength: float = 0.1):
+        super().__init__(primitives, peak, min(edges), view_strength)
+        self.edges = edges
+
+    def _parts(self, x: torch.Tensor) -> torch.Tensor:
+        cols = tuple(x.t().contiguous())
+        logits = [(_sdf(p, cols) * (-1.0 / e)).clamp(min=-30.0) for p, e in zip(self.primitives, self.edges)]
+        return torch.sigmoid(torch.stack(logits, -1)) * self.peak
+
+    def query(self, x: torch.Tensor, d: torch.Tensor):
+        parts = self._parts(x)
+        sigma = parts.sum(-1)
+        colours = x.new_tensor([p.colour for p in self.primitives])[None].expand(x.shape[0], -1, -1).clone()
+        u = x / torch.sqrt((x * x).sum(-1, keepdim=True) + _EPS2)
+        sky = 0.5 + 0.5 * torch.tanh(3.0 * u[:, 2:])
+        base = (1 - sky) * x.new_tensor([0.45, 0.36, 0.26]) + sky * x.new_tensor([0.55, 0.72, 0.95])
+        chequer = torch.sin(5.0 * torch.atan2(u[:, 1], u[:, 0])) * torch.sin(4.0 * torch.asin(u[:, 2].clamp(-1, 1)))
+        colours[:, -1] = base * (0.75 + 0.25 * torch.tanh(3.0 * chequer))[:, None]
+        rgb = (parts[:, :, None] * colours).sum(1) / (sigma[:, None] + 1e-6)
+        shade = 1.0 - 0.5 * self.view_strength * (1.0 - d.to(x.dtype) @ x.new_tensor(_LIGHT))
+        return sigma, rgb * shade[:, None]
+
+
+def unbounded_field() -> UnboundedField:
+    """The world field of the built-in "unbounded" scene (cameras on a ring of radius 2 around the origin):
+    a table-top group within 0.8 of the origin, five pillars at distance 5 and a textured shell beyond 40."""
+    ring = [Primitive("box", (5.0 * math.cos(a), 5.0 * math.sin(a), 0.0), (0.5, 0.5, 1.6), c)
+            for a, c in zip([0.3 + 2 * math.pi * k / 5 for k in range(5)],
+                            [(0.85, 0.3, 0.25), (0.3, 0.7, 0.35), (0.3, 0.4, 0.85), (0.9, 0.8, 0.3), (0.7, 0.4, 0.8)])]
+    near = [Primitive("box", (0.0, 0.0, -0.45), (0.6, 0.6, 0.08), (0.72, 0.72, 0.75)),
+            Primitive("sphere", (0.0, 0.0, 0.0), (0.35,), (0.9, 0.45, 0.2)),
+            Primitive("sphere", (0.4, -0.3, -0.2), (0.17,), (0.95, 0.85, 0.2)),
+            Primitive("torus", (-0.3, 0.35, -0.25), (0.2, 0.07), (0.3, 0.5, 0.9), tilt=0.4)]
+    shell = Primitive("shell", (0.0, 0.0, 0.0), (40.0,), (0.5, 0.5, 0.5))
+    return UnboundedField(near + ring + [shell], peak=60.0, edges=[0.02] * 4 + [0.05] * 5 + [0.5])
 
 
 def look_at(positions: torch.Tensor) -> torch.Tensor:

@@ -46,6 +46,7 @@ class FieldView:
     head: object = None
     step_index: int = 0  # the training step the view shows
     extra: dict = dc_field(default_factory=dict)
+    space: object = None  # the trainer's gridnerf.spaces space (None: the box, rays as they are)
 
     @classmethod
     def of(cls, trainer, head=None, snapshot: bool = False) -> "FieldView":
@@ -63,7 +64,7 @@ class FieldView:
             field.eval()
         rc = trainer.cfg.render
         return cls(field, est, trainer.aabb, trainer.eval_step_size, trainer.background, rc.chunk, rc.mlp_dtype,
-                   head, int(trainer.global_step))
+                   head, int(trainer.global_step), space=getattr(trainer, "space", None))
 
     @property
     def device(self) -> torch.device:
@@ -106,8 +107,10 @@ class FrameJob:
         o, d = self.rays[0][s:e], self.rays[1][s:e]
         v = self.view
         if self.output in ("rgb", "depth", "opacity"):
-            out = render_rays(v.field, o, d, v.aabb, v.step, self.bg, v.estimator, chunk=v.chunk,
-                              mlp_dtype=v.mlp_dtype)
+            def fn(o2, d2):
+                return render_rays(v.field, o2, d2, v.aabb, v.step, self.bg, v.estimator, chunk=v.chunk,
+                                   mlp_dtype=v.mlp_dtype, space=None if v.space is None else v.space.sampling)
+            out = fn(o, d) if v.space is None else v.space.render(fn, o, d)  # as Trainer.render_view
             part = {"rgb": out.rgb, "depth": out.depth, "opacity": out.opacity}[self.output]
             if self.output == "depth":
                 part = torch.stack([out.depth, out.opacity], -1)

@@ -104,9 +104,10 @@ class Viewer:
         cams = split.cameras
         up = up_direction(cams)
         self.server.scene.set_up_direction(tuple(float(u) for u in up))
-        self.box = add_scene_box(self.server, trainer.aabb.cpu().numpy())
-        self.centre = (0.5 * (trainer.aabb[0] + trainer.aabb[1])).double().cpu().numpy()
-        self.frusta = add_frusta(self.server, split, trainer.aabb, on_click=self._frustum_clicked)
+        box = trainer.space.world_aabb  # the world region the field stands for (scene.space)
+        self.box = add_scene_box(self.server, box.cpu().numpy())
+        self.centre = (0.5 * (box[0] + box[1])).double().cpu().numpy()
+        self.frusta = add_frusta(self.server, split, box, on_click=self._frustum_clicked)
         fy, h = float(cams.intrinsics[0, 1]), cams.height
         self.initial_fov = 2.0 * math.atan(0.5 * h / fy)
         ic = self.server.initial_camera
