@@ -2,14 +2,17 @@
 # The encodings on lego_400, on the GPU machine, after `gpu_session.sh stage1` and `stage2` (warp in
 # /tmp/site, lego_400 in /tmp/lego_400; carry .gpu/lego_c with this call for the whole 200-view test set).
 # PARTS (default "tests dense multires"):
-#   tests     the cuda kernel tests, the hash grid's and the distortion's included
+#   tests     the cuda kernel tests, the hash grid's and the distortion's included (a fresh machine compiles
+#             every kernel: ~300 of them passed in 200 s on 2026-12-25 before the limit; give it PART_S=400)
 #   dense     gridnerf bench, preset lego (dense 256^3 x 16 grid)
 #   tune      benchmarks/sweep.py on lego_multires: TUNE_VARIANTS (NAME:K=V;K=V ...), a step profile of the
 #             first (TUNE_PROFILE steps, default 20), SWEEP budgets TUNE_BUDGETS (default 10,20,60) on
 #             TUNE_VIEWS test views (default 25); the winner's overrides go to /tmp/best_multires.txt
 #   multires  gridnerf bench, preset lego_multires (hash grid), MULTIRES_SETS adds --set overrides
 #             (MULTIRES_SETS=best: the tune part's winner)
-#   mlp       the fused tile MLP against cuBLAS (benchmarks/mlp_bench.py)
+#   hashgrid  the hash grid's forward and backward, with and without a padded sample buffer (hashgrid_bench.py)
+#   mlp       the fused tile MLP against cuBLAS (benchmarks/mlp_bench.py); on 2026-12-25 (H200) it printed
+#             nothing in 200 s (its tile kernels' first compile?): give it PART_S=400 alone
 #   peer      torch-ngp beside it (needs .gpu/peer carried: ../shared/tools/peer/README.md)
 # BUDGETS (default 10,20,60), REPEATS (default 3), EVAL_VIEWS (default 0 = all 200), RENDER_VIEWS (default 0 = all).
 # Each part has its own time limit (PART_S, default 280 s) so a cut call still returns what ran.
@@ -45,6 +48,10 @@ for part in $PARTS; do
         "${variants[@]}" --out "$OUT/tune.json" 2>&1 | tee "$OUT/tune.log" | grep -v Warning | grep "^\[" | cut -c1-300
       python3 -P benchmarks/sweep.py --best "$OUT/tune.json" | sed 's/--set //g' > /tmp/best_multires.txt || true
       echo "best: $(cat /tmp/best_multires.txt)"
+      ;;
+    hashgrid)
+      timeout "$PART_S" python3 -P benchmarks/hashgrid_bench.py --out "$OUT/hashgrid_bench.json" 2>&1 \
+        | tee "$OUT/hashgrid_bench.log" | grep -v Warning | tail -8
       ;;
     mlp)
       timeout "$PART_S" python3 -P benchmarks/mlp_bench.py --out "$OUT/mlp_bench.json" 2>&1 | tee "$OUT/mlp_bench.log" | tail -14

@@ -95,15 +95,27 @@ def hashgrid_backward(
     table_size: int,
     grad_table: wp.array2d(dtype=Any),
 ):
-    """grad_table [S, F] (the points' dtype) must be zeroed before the launch: atomic scatter-add."""
+    """grad_table [S, F] (the points' dtype) must be zeroed before the launch: atomic scatter-add.
+
+    A point whose gradient on this level is zero adds nothing and is skipped: the sample buffer's unused
+    slots (one dummy point, many copies) would otherwise send all their atomics to the same 8 rows, and
+    same-address atomics serialise. On an H200 this kernel took 11.5 ms of a 15.4 ms lego_multires step
+    (288 k slots, 186 k used) against 0.8 ms for 197 k samples without padding (benchmarks/hashgrid_bench.py)."""
     l, i = wp.tid()
+    n_feat = grad_table.shape[1]
+    zero = type(points[i, 0])(0.0)
+    nonzero = int(0)
+    for f in range(n_feat):
+        if grad_out[i, l * n_feat + f] != zero:
+            nonzero = 1
+    if nonzero == 0:
+        return
     offset = levels[l, 0]
     res = levels[l, 1]
     hashed = levels[l, 2]
     bx, fx = unit_cell(points[i, 0], res)
     by, fy = unit_cell(points[i, 1], res)
     bz, fz = unit_cell(points[i, 2], res)
-    n_feat = grad_table.shape[1]
     for corner in range(8):
         r = vertex_row(bx + (corner >> 2), by + ((corner >> 1) & 1), bz + (corner & 1), offset, res, hashed,
                        table_size)

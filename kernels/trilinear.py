@@ -74,12 +74,16 @@ def trilinear_backward(
     res_z: int,
     grad_grid: wp.array2d(dtype=Any),
 ):
-    """grad_grid must be zeroed before the launch: it is accumulated with atomics."""
+    """grad_grid must be zeroed before the launch: it is accumulated with atomics. A zero gradient is
+    skipped: the sample buffer's unused slots (copies of one dummy point) would send their atomics to the
+    same 8 voxels, and same-address atomics serialise."""
     i, f = wp.tid()
+    g = grad_out[i, f]
+    if g == type(g)(0.0):
+        return
     bx, fx = cell_and_fraction(coords[i, 0], res_x)
     by, fy = cell_and_fraction(coords[i, 1], res_y)
     bz, fz = cell_and_fraction(coords[i, 2], res_z)
-    g = grad_out[i, f]
     for corner in range(8):
         v = corner_index(corner, bx, by, bz, res_x, res_y, res_z)
         wp.atomic_add(grad_grid, v, f, corner_weight(corner, fx, fy, fz) * g)

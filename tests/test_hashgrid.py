@@ -180,6 +180,49 @@ def test_half_table_accumulates_in_float32(device):
     torch.testing.assert_close(g_k.double(), g_t, atol=1e-5, rtol=2e-3)  # float16's rounding of the sums
 
 
+def test_zero_gradients_are_skipped_exactly(device):
+    """The backward skips a (point, level) whose gradient is zero (the sample buffer's unused slots): many
+    copies of one point with zero gradient, rows with a single zero feature (which must still scatter),
+    and ordinary rows give the float64 twin's gradient."""
+    gen = torch.Generator().manual_seed(13)
+    lv, levels, rows = layout(**SMALL, device=device)
+    points = torch.cat([random_points(300, torch.float64, device, gen),
+                        torch.full((200, 3), 0.37, dtype=torch.float64, device=device)])
+    g_out = (torch.rand(500, 10, generator=gen, dtype=torch.float64) * 2 - 1).to(device)
+    g_out[300:] = 0.0       # the padding: one point, zero gradient
+    g_out[:100, 0::2] = 0.0  # one of each level's two features zero: not skipped
+    g_out[100:150, 4:6] = 0.0  # one level of these rows zero: that level skipped, the others not
+    table = random_table(rows, 2, torch.float64, device, gen).requires_grad_(True)
+    (g_t,) = torch.autograd.grad(hashgrid_encode_torch(table, points, levels, SMALL["table_size"]), table, g_out)
+    g_k = ops.hashgrid_table_grad(g_out, points, levels, SMALL["table_size"], table.shape)
+    torch.testing.assert_close(g_k, g_t, atol=1e-12, rtol=1e-12)
+    assert int((g_k != 0).sum()) > rows  # not vacuous: most rows received something
+
+
+def test_unused_sample_slots_get_zero_gradient(monkeypatch):
+    """A training step with a sample buffer larger than its demand: the encoding's gradient is exactly zero
+    on the slots past the demand (so the backward's zero skip takes them all) and not on the used ones."""
+    from gridnerf.ops import hashgrid as hashgrid_ops
+    from gridnerf.scenes.procedural import make_procedural_scene
+
+    seen = []
+    original = hashgrid_ops.hashgrid_table_grad
+    monkeypatch.setattr(hashgrid_ops, "hashgrid_table_grad",
+                        lambda grad_out, *a: seen.append(grad_out.clone()) or original(grad_out, *a))
+    scene = make_procedural_scene("spheres", resolution=16, n_train=6, n_test=2)
+    cfg = multires_config()
+    cfg.occupancy.enabled = True
+    cfg.occupancy.warmup_steps = 0
+    trainer = _trainer(cfg, scene)
+    trainer.train(steps=3)
+    est = trainer.estimator
+    demand = int(est.demand)
+    assert seen and seen[-1].shape[0] > demand > 0, (seen[-1].shape, demand)
+    last = seen[-1]
+    assert torch.all(last[demand:] == 0)
+    assert int((last[:demand] != 0).any(1).sum()) > demand // 2
+
+
 def test_empty_and_bad_inputs(device):
     lv, levels, rows = layout(**SMALL, device=device)
     table = torch.rand(rows, 2, dtype=torch.float64, device=device, requires_grad=True)

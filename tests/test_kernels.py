@@ -53,6 +53,23 @@ def test_trilinear_reproduces_affine_xyz_field(device):
     torch.testing.assert_close(out, a + b * px + c * py + d * pz + e * px * py * pz, atol=1e-12, rtol=0)
 
 
+def test_trilinear_backward_with_zero_gradients(device):
+    """Zero gradients are skipped (the sample buffer's unused slots, copies of one point): the gradient still
+    equals the twin's with zero rows, single zero entries and a block of duplicate points."""
+    gen = torch.Generator().manual_seed(8)
+    res = (5, 6, 4)
+    grid = random_grid(res, 4, torch.float64, device, gen).requires_grad_(True)
+    coords = torch.cat([random_coords(300, res, torch.float64, device, gen),
+                        torch.full((200, 3), 1.3, dtype=torch.float64, device=device)])
+    g_out = torch.randn(500, 4, generator=gen, dtype=torch.float64).to(device)
+    g_out[300:] = 0.0
+    g_out[:100, 1] = 0.0
+    (g_k,) = torch.autograd.grad(ops.trilinear(grid, coords), grid, g_out)
+    (g_t,) = torch.autograd.grad(twins.trilinear_torch(grid, coords), grid, g_out)
+    torch.testing.assert_close(g_k, g_t, atol=1e-12, rtol=1e-12)
+    assert int((g_k != 0).sum()) > grid.numel() // 2
+
+
 def test_trilinear_gradcheck_float64(device):
     gen = torch.Generator().manual_seed(5)
     grid = random_grid((3, 4, 2), 2, torch.float64, device, gen).requires_grad_(True)
