@@ -11,7 +11,7 @@ import torch
 
 from gridnerf.errors import ConfigError, GridNerfError
 from gridnerf.viz import MISSING_PYVISTA, require_pyvista
-from gridnerf.viz import grids
+from gridnerf.viz import cameras, grids, sphere_map
 
 W, H = 320, 240
 
@@ -159,7 +159,7 @@ def test_frusta_follow_the_opengl_convention():
 
     c2w = torch.eye(4)[None]
     cams = Cameras(c2w, torch.tensor([[100.0, 100.0, 50.0, 40.0]]), 100, 80)
-    fr = grids.camera_frusta(cams, depth=2.0)
+    fr = cameras.camera_frusta(cams, depth=2.0)
     tl, tr, br, bl = fr.corners[0]
     np.testing.assert_allclose(fr.forward[0], [0, 0, -1])
     assert np.allclose(fr.corners[0][:, 2], -2.0)
@@ -169,12 +169,12 @@ def test_frusta_follow_the_opengl_convention():
 
 
 def test_frusta_of_procedural_cameras_look_at_the_box(trained):
-    fr = grids.camera_frusta(trained.scene.train.cameras, aabb=trained.aabb,
+    fr = cameras.camera_frusta(trained.scene.train.cameras, aabb=trained.aabb,
                              images=trained.scene.train.images, thumb_size=16)
     to_centre = -fr.centres / np.linalg.norm(fr.centres, axis=1, keepdims=True)
     assert (fr.forward * to_centre).sum(1).min() > 0.999
     assert fr.images.shape[1:] == (16, 16, 3) and fr.images.dtype == np.uint8
-    assert fr.depth == pytest.approx(grids.default_frustum_depth(fr.centres, trained.aabb))
+    assert fr.depth == pytest.approx(cameras.default_frustum_depth(fr.centres, trained.aabb))
 
 
 def test_feature_pca_finds_the_dominant_direction():
@@ -224,7 +224,7 @@ def test_unpack_bitfield_matches_the_twin():
 
 
 def test_visibility_map_of_a_half_space():
-    sm = grids.visibility_map(lambda x, w: (w[:, 2] > 0).float(), (0, 0, 0), n_lat=9, n_lon=17)
+    sm = sphere_map.visibility_map(lambda x, w: (w[:, 2] > 0).float(), (0, 0, 0), n_lat=9, n_lon=17)
     assert sm.values.shape == (9, 17)
     np.testing.assert_allclose(np.linalg.norm(sm.directions, axis=-1), 1.0)
     assert sm.values[:4].min() == 1.0 and sm.values[5:].max() == 0.0  # upper hemisphere visible

@@ -1,7 +1,7 @@
 """pyvista scenes of grids, meshes and cameras (the `viz` extra). pyvista is imported only here.
 
-- `gridnerf.viz.grids`: numpy extraction (density, occupancy levels, feature PCA, camera frusta,
-  visibility maps); never imports pyvista.
+- `gridnerf.viz.grids`: numpy extraction (density, occupancy levels, feature PCA); `viz.cameras` (camera
+  frusta) and `viz.sphere_map` (visibility over directions) likewise; none imports pyvista.
 - `gridnerf.viz.scenes`: the pyvista plotters (imports pyvista; `require_pyvista()` says which extra
   to install when it is missing).
 - `gridnerf.viz.command`: `gridnerf inspect` (`add_parser`, `run`, and `inspect()` for a Trainer).

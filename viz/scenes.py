@@ -16,7 +16,9 @@ import functools
 import numpy as np
 
 from . import require_pyvista
-from .grids import FeaturePCA, Frusta, OccupancyLevel, SphereMap, Volume, slice_index
+from .cameras import Frusta
+from .grids import FeaturePCA, OccupancyLevel, Volume, slice_index
+from .sphere_map import SphereMap
 
 pv = require_pyvista()
 

@@ -76,7 +76,7 @@ class View:
         return t
 
     def frusta(self, split: str, thumbnails: bool):
-        from .grids import camera_frusta
+        from .cameras import camera_frusta
 
         sp = getattr(self.t.scene, split, None)
         if sp is None or len(sp) == 0:
@@ -316,7 +316,8 @@ class View:
 
     def cameras(self, scenes, split="train", thumbnails=False, threshold=None, **kw):
         from .. import export as ex
-        from .grids import frusta_mesh, isosurface
+        from .cameras import frusta_mesh
+        from .grids import isosurface
 
         fr = self.frusta(split, thumbnails)
         pl = scenes.new_plotter(kw["off_screen"], kw["window_size"])
@@ -339,7 +340,8 @@ class View:
 
     def visibility(self, scenes, point=None, threshold=None, **kw):
         from ..visibility import MarchGrid
-        from .grids import isosurface, visibility_map
+        from .grids import isosurface
+        from .sphere_map import visibility_map
 
         dev = self.t.device
         p = np.asarray(point if point is not None else 0.5 * (self.aabb[0] + self.aabb[1]), dtype=np.float64)
