@@ -26,6 +26,7 @@ import torch
 from .bench import device_name, time_render, time_to_psnr
 from .configfile import config_diff, find_preset, resolve_config, tomllib, valid_keys
 from .errors import ConfigError
+from .files import atomic_write_bytes
 from .train import resolve_device
 
 GRID = ("method.name=grid",)
@@ -173,7 +174,7 @@ def run_methods_bench(cfgs: dict, base, scene, out: Path, budgets: list[float], 
               "gt": [split.images[i].clamp(0, 1).cpu().numpy() for i in range(k)], "methods": {}}
 
     def save():
-        (out / "bench.json").write_text(json.dumps(bench, indent=2))
+        atomic_write_bytes(out / "bench.json", (json.dumps(bench, indent=2) + "\n").encode("utf-8"))
 
     for name, cfg in cfgs.items():
         log(f"bench: training {name} for budgets {budgets} s")
