@@ -29,6 +29,7 @@ CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.json"
 LOG = "train.log"
 RENDERS = "renders"
+VISIBILITY_HEAD = "visibility.pt"  # the distilled NeRV head (gridnerf distill, joint training)
 
 # Keys that steer a run without changing what it is: a resumed run may change them (how a step or a render
 # executes: a CUDA graph, the rendering MLPs' precision, rendering rounds, as the chunk and the device).

@@ -380,10 +380,12 @@ def visibility_head(trainer, run_path=None):
     """(the run's NeRV visibility head, where it came from), or (None, None): RUN/visibility.pt when there
     is one (the head `gridnerf relight` uses: written by joint training, replaced by `gridnerf distill`),
     else the head the checkpoint trains jointly (trainer.visibility.head)."""
-    if run_path is not None and (Path(run_path) / "visibility.pt").is_file():
+    from ..rundir import VISIBILITY_HEAD
+
+    if run_path is not None and (Path(run_path) / VISIBILITY_HEAD).is_file():
         from ..visibility import load_head
 
-        return load_head(Path(run_path) / "visibility.pt", trainer.aabb, trainer.device), "visibility.pt"
+        return load_head(Path(run_path) / VISIBILITY_HEAD, trainer.aabb, trainer.device), VISIBILITY_HEAD
     joint = getattr(trainer, "visibility", None)
     head = getattr(joint, "head", joint)
     if head is not None and callable(head):

@@ -71,7 +71,7 @@ def start_training_viewer(args, trainer, run):
 def cmd_view(args) -> int:
     from ..rundir import RunDir
     from .runs import load_run
-    from .visibility import HEAD_FILE
+    from ..rundir import VISIBILITY_HEAD
 
     check_server_args(args)
     if args.max_seconds is not None and args.max_seconds < 0:
@@ -79,7 +79,7 @@ def cmd_view(args) -> int:
     run = RunDir(args.run)
     trainer = load_run(run, args.device, training_views=True)
     head = None
-    head_path = run.path / HEAD_FILE  # `gridnerf distill`'s (or a joint run's) head: visibility, relit outputs
+    head_path = run.path / VISIBILITY_HEAD  # `gridnerf distill`'s (or a joint run's) head: visibility, relit outputs
     if head_path.is_file():
         from ..visibility import load_head
 

@@ -9,10 +9,10 @@ from __future__ import annotations
 import dataclasses
 import time
 
+from ..rundir import VISIBILITY_HEAD
 from .report import created, hold
 from .runs import check_finite, finite_float
 
-HEAD_FILE = "visibility.pt"
 STATS_FILE = "visibility.json"
 
 
@@ -145,9 +145,9 @@ def cmd_distill(args) -> int:
                  non_finite_steps=int(dist.non_finite))
     check_finite(f"{run.path}: distilled head", {"its held-out |dV|": stats["mean_abs_v"],
                                                  "its final loss": stats["final_loss"]})
-    save_head(head, vc, run.path / HEAD_FILE, stats)
+    save_head(head, vc, run.path / VISIBILITY_HEAD, stats)
     run.write_json(STATS_FILE, stats)
-    print(_summary(stats, seconds, run.path / HEAD_FILE))
+    print(_summary(stats, seconds, run.path / VISIBILITY_HEAD))
     return 0
 
 
@@ -166,7 +166,7 @@ def save_joint_head(trainer, run, pairs: int = 1 << 15, n_rays: int = 1 << 14) -
     vc = jd.cfg
     if jd.steps == 0:
         note = (f"visibility head not trained (warm-up {vc.warmup_steps} steps, trained to step "
-                f"{trainer.global_step}); no {HEAD_FILE} written (run `gridnerf distill {run.path}`)")
+                f"{trainer.global_step}); no {VISIBILITY_HEAD} written (run `gridnerf distill {run.path}`)")
         run.log(note)
         return note
     grid = MarchGrid.from_field(trainer.field, vc.grid_resolution or None, aabb=trainer.aabb)  # the head's box
@@ -179,9 +179,9 @@ def save_joint_head(trainer, run, pairs: int = 1 << 15, n_rays: int = 1 << 14) -
     stats = held_out_stats(jd.head, grid, rays, pairs, 2.0 * grid.step, gen)
     stats.update(steps=jd.steps, source="joint", trained_to_step=int(trainer.global_step),
                  non_finite_steps=int(jd.distiller.non_finite))
-    save_head(jd.head, vc, run.path / HEAD_FILE, stats)
+    save_head(jd.head, vc, run.path / VISIBILITY_HEAD, stats)
     run.write_json(STATS_FILE, stats)
-    line = _summary(stats, None, run.path / HEAD_FILE).replace("visibility head:",
+    line = _summary(stats, None, run.path / VISIBILITY_HEAD).replace("visibility head:",
                                                                 f"visibility head ({jd.steps} joint steps):")
     run.log(line)
     return line
@@ -213,7 +213,7 @@ def cmd_relight(args) -> int:
         raise GridNerfError(f"--orbit-light needs a dir:THETA,PHI light, not {args.light!r}")
     run = RunDir(args.run)
     run.require_run()
-    head_path = run.path / HEAD_FILE
+    head_path = run.path / VISIBILITY_HEAD
     if args.visibility == "head" and not head_path.is_file():
         raise GridNerfError(f"{head_path}: no visibility head: run `gridnerf distill {run.path}` (or train "
                             f"with [visibility] enabled = true), or relight with --visibility march")
