@@ -212,3 +212,42 @@ def test_launch_cache_repacks_only_changed_scalars():
     assert same_scalar(0.5, 0.5) and not same_scalar(0.0, -0.0)
     assert same_scalar(wp.float32(0.25), wp.float32(0.25)) and not same_scalar(wp.float32(0.0), wp.float32(-0.0))
     assert not same_scalar(wp.float32(0.25), wp.float64(0.25))
+
+
+def test_launch_cache_is_per_thread():
+    """Two threads launching the same kernel with their own tensors each get their own result: a recorded
+    command is re-pointed before each launch, so the cache must not be shared between threads."""
+    import importlib
+    import sys
+    import threading
+
+    launch_module = importlib.import_module("gridnerf.ops.launch")  # (gridnerf.ops.launch is also a function)
+
+    gen = torch.Generator().manual_seed(4)
+    grids = [random_grid((4, 4, 4), 3, torch.float32, "cpu", gen) for _ in range(2)]
+    coords = [random_coords(257, (4, 4, 4), torch.float32, "cpu", gen) for _ in range(2)]
+    expected = [twins.trilinear_torch(g, c) for g, c in zip(grids, coords)]
+    ops.trilinear(grids[0], coords[0])  # the module loads once, before the threads
+    errors, caches = [], []
+    start = threading.Barrier(2)
+
+    def work(k):
+        start.wait()
+        for _ in range(100):
+            out = ops.trilinear(grids[k], coords[k])
+            if not torch.allclose(out, expected[k], atol=1e-6):
+                errors.append(k)
+        caches.append(launch_module._launches())
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(2)]
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # interleave the threads inside launches (a shared cache then fails now and then)
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(interval)
+    assert not errors
+    assert len(caches) == 2 and caches[0] is not caches[1]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 
 import torch
 import warp as wp
@@ -73,7 +74,17 @@ def _warp_stream(device: torch.device):
     return stream
 
 
-_LAUNCHES: dict = {}
+# Recorded launch commands, one cache a thread: a command's parameters are re-pointed before each launch,
+# so two threads sharing one could launch with each other's arguments (the viewer's render thread takes
+# turns with training, but a library user's threads need not).
+_LOCAL = threading.local()
+
+
+def _launches() -> dict:
+    cache = getattr(_LOCAL, "launches", None)
+    if cache is None:
+        cache = _LOCAL.launches = {}
+    return cache
 
 
 def _signature(arg):
@@ -100,14 +111,15 @@ def launch(kernel, dim, inputs, outputs, device: torch.device):
     stream = _warp_stream(device) if device.type == "cuda" else None
     args = (*inputs, *outputs)
     key = (kernel, str(device), 1 if isinstance(dim, int) else len(dim), tuple(map(_signature, args)))
-    entry = _LAUNCHES.get(key)
+    launches = _launches()
+    entry = launches.get(key)
     if entry is None:
         conv = [wp.from_torch(t, requires_grad=False) if isinstance(t, torch.Tensor) else t for t in inputs]
         outs = [wp.from_torch(t, requires_grad=False) for t in outputs]
         cmd = wp.launch(kernel, dim=dim, inputs=conv, outputs=outs, device=wp_device, record_cmd=True)
         cmd.fwd_args = None  # (kept for Warp's own captures, unused here) must not pin the first call's tensors
         # [command, its dim, its scalar arguments]: unchanged ones are not packed again
-        _LAUNCHES[key] = [cmd, dim, {i: a for i, a in enumerate(args) if not isinstance(a, torch.Tensor)}]
+        launches[key] = [cmd, dim, {i: a for i, a in enumerate(args) if not isinstance(a, torch.Tensor)}]
     else:
         cmd, last_dim, scalars = entry
         for i, arg in enumerate(args):
