@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Packs what the GPU machine needs into the ignored .gpu/ folder, in pieces that fit the 64 MiB a device
 # call carries: warp (two parts, ../shared/tools/gpu/pack-warp.sh), the lego_400 data (lego_a: the json
-# files and train/; lego_b and lego_c: the two halves of test/, all 200 views), pylib (pure-Python
+# files and train/; lego_b and lego_c: the two halves of test/, all 200 views), fern (images_8), pylib (pure-Python
 # packages the GPU machine lacks) and install-warp.sh. Run once, from the project root:
 #   bash benchmarks/gpu_pack.sh [LEGO_DIR]      (default ../shared/data/lego_400)
 # Then the calls of benchmarks/gpu_session.sh's header.
@@ -24,6 +24,10 @@ if [ -d "$lego" ] && [ ! -d .gpu/lego_c ]; then
     if [ $i -lt $((n / 2)) ]; then cp "$lego/test/$f" .gpu/lego_b/test/; else cp "$lego/test/$f" .gpu/lego_c/test/; fi
     i=$((i + 1))
   done
+fi
+fern=${FERN_DIR:-../shared/data/fern}
+if [ -d "$fern/images_8" ] && [ ! -d .gpu/fern ]; then  # fern images_8 and its poses (6.5 MiB)
+  mkdir -p .gpu/fern && cp -r "$fern/images_8" "$fern/poses_bounds.npy" .gpu/fern/
 fi
 if [ ! -d .gpu/pylib ]; then
   python3 -m pip install -q --no-deps --target .gpu/pylib tomli_w
