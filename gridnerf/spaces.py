@@ -78,15 +78,19 @@ class NdcSpace(BoxSpace):
         self.fx, self.fy, self.width, self.height, self.near = fx, fy, width, height, near
 
     def map_rays(self, rays_o, rays_d):
+        """World rays [R, 3] -> NDC rays; a ray not looking down -z (a viewer's or an orbit's camera turned
+        away) has no NDC ray: it gets a zero direction, a miss (background, opacity 0), not the mirrored
+        image ndc_rays would give it of what lies behind it."""
         o, d = ndc_rays(rays_o, rays_d, self.fx, self.fy, self.width, self.height, self.near)
-        return o, unit_directions(d)
+        ahead = rays_d[:, 2:] < 0
+        return torch.where(ahead, o, torch.zeros_like(o)), torch.where(ahead, unit_directions(d), torch.zeros_like(d))
 
     def metric_depth(self, out, rays_o, rays_d, mapped_o, mapped_d):
         a = out.opacity
         hit = a > 1e-6
         p = mapped_o + (out.depth / torch.where(hit, a, torch.ones_like(a)))[:, None] * mapped_d
         z = 2.0 * self.near / (torch.clamp(p[:, 2], max=1.0 - 1e-3) - 1.0)  # the world z of that NDC point
-        dist = (z - rays_o[:, 2]) / rays_d[:, 2]
+        dist = (z - rays_o[:, 2]) / unit_directions(rays_d)[:, 2]  # world units, whatever |rays_d|
         depth = torch.where(hit, a * dist, torch.zeros_like(a))
         return RenderOutput(out.rgb, out.opacity, depth, out.samples_per_ray, out.aux_rgb)
 
@@ -180,5 +184,15 @@ def _contract_space(cfg, cams, device) -> ContractSpace:
         raise ConfigError("'scene.space' = 'contract': the training cameras all sit at the centre; set "
                           "'scene.radius' (the world length of one normalised unit)")
     t_lin = rc.t_lin or reach / radius + 1.0
-    return ContractSpace(center.float().to(device), radius, Contraction(t_lin, rc.near, rc.far))
+    space = ContractSpace(center.float().to(device), radius, Contraction(t_lin, rc.near, rc.far))
+    for key in ("step_divisions", "train_step_divisions"):
+        divisions = getattr(rc, key) or rc.step_divisions
+        try:  # built here (and cached) rather than at the first step, after the run folder is made
+            space.sampling.t_grid(space.step(divisions))
+        except ValueError as e:
+            why = "holds no sample" if "no sample" in str(e) else f"is too long ({str(e).split(': ', 1)[-1]})"
+            raise ConfigError(f"'scene.space' = 'contract': 'render.near' = {rc.near:g} to 'render.far' = {rc.far:g} "
+                              f"(normalised units) {why} at the step of 'render.{key}' = {divisions} "
+                              f"({space.step(divisions):.3g})") from None
+    return space
 

@@ -377,7 +377,7 @@ def test_training_through_a_distorted_lens(tmp_path):
 @pytest.mark.slow
 def test_fern_short_cpu_run():
     """configs/llff.toml on fern's images_16, cut to a CI-sized run (a 48^3 grid, 100 steps of 1024 rays, coarse
-    steps, 2 threads): the 3 held-out views of the LLFF split reach 16.5 dB (18.1 measured)."""
+    steps, 2 threads; the preset's NDC): the 3 held-out views of the LLFF split reach 16.5 dB (17.85 measured)."""
     if not (FERN / "poses_bounds.npy").is_file() or not (FERN / "images_16").is_dir():
         pytest.skip(f"fern (images_16, poses_bounds.npy) not found at {FERN}")
     from gridnerf.configfile import resolve_config

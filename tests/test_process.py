@@ -211,7 +211,7 @@ def test_fern_poses_and_a_short_training(tmp_path):
     degrees = float(np.degrees(turn.magnitude()).max())
 
     train_start = time.perf_counter()
-    short = ["scene.downscale=1", "train.steps=100", "train.batch_rays=1024", "field.resolution=48",
+    short = ["scene.downscale=1", "scene.space=box", "train.steps=100", "train.batch_rays=1024", "field.resolution=48",
              "field.initial_resolution=0", "field.upsample_steps=[]", "occupancy.resolution=48",
              "render.step_divisions=96", "render.train_step_divisions=64"]
     rc, _, err = gridnerf("train", "--config", "llff", "--data", out, "--out", tmp_path / "run", "--device", "cpu",

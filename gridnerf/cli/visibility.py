@@ -54,6 +54,8 @@ def _at_least(name: str, value, low) -> None:
 
 def _box_only(trainer, command: str) -> None:
     """Visibility and relighting march a linear box: a run in NDC or contracted space is refused."""
+    from ..errors import GridNerfError
+
     if trainer.space.name != "box":
         raise GridNerfError(f"gridnerf {command} needs a run with scene.space = 'box'; this one's is "
                             f"{trainer.space.name!r}")
