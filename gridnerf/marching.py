@@ -29,6 +29,13 @@ class BoxMarch:
         return o + t[:, None] * d
 
     @staticmethod
+    def step_growth(x: torch.Tensor, aabb: torch.Tensor, resolution) -> torch.Tensor | None:
+        """How much longer than the base step a sample in the cell around grid point x [N, 3] (of a grid of
+        `resolution` (X, Y, Z) cells over aabb [2, 3]) can be, [N]; None: never (the box's steps are all one
+        length)."""
+        return None
+
+    @staticmethod
     def dense_samples(rays_o, rays_d, box, step: float) -> torch.Tensor:
         """The dense samples the rays have in the box (a device sum; the rendering statistics)."""
         near, far = ray_aabb_intersect(rays_o, rays_d, box.to(rays_o))
@@ -52,6 +59,17 @@ class ContractMarch(BoxMarch):
 
     def points(self, o, d, t):
         return self.space.points(o, d, t)
+
+    def step_growth(self, x: torch.Tensor, aabb: torch.Tensor, resolution) -> torch.Tensor:
+        """Past t_lin a step is base * t / t_lin. A cell whose outer L-inf norm in contracted space is s > 1
+        holds world points of L-inf norm up to M = 1 / (2 - s), so at most sqrt(3) M + 1 from a camera in
+        the unit ball (the auto radius puts them there): its samples are up to max(1, min(far, that) / t_lin)
+        base steps long."""
+        extent = aabb[1] - aabb[0]
+        cell = torch.stack([extent[i] / r for i, r in enumerate(resolution)]).amax()  # a device scalar: no sync
+        s = (x.abs().amax(-1) + cell).clamp(max=2.0 - 1e-6)
+        reach = torch.where(s > 1.0, 3.0 ** 0.5 / (2.0 - s), 3.0 ** 0.5 * s) + 1.0
+        return (reach.clamp(max=self.space.far) / self.space.t_lin).clamp(min=1.0)
 
     def dense_samples(self, rays_o, rays_d, box, step: float) -> torch.Tensor:
         return torch.tensor(float(rays_o.shape[0] * self.space.samples_per_ray(step)), device=rays_o.device)

@@ -31,7 +31,8 @@ class OccupancyGrid(nn.Module):
     """Occupancy estimator over a box (nerfacc's OccGridEstimator pattern, instant-ngp's rules).
 
     Buffers: `density` [X, Y, Z] float32, the decayed maximum of sigma at jittered points per cell (UNSEEN for
-    cells no camera sees); `bitfield` [bytes] uint8, cells with density > `threshold` [1] = min(mean density,
+    cells no camera sees; in contracted space sigma times how much longer than `step` the cell's samples can
+    be, marcher.step_growth, so the threshold below stays a bound on one sample's opacity); `bitfield` [bytes] uint8, cells with density > `threshold` [1] = min(mean density,
     density_threshold(tau, step)) (gridnerf.occupancy_rule: a step through the cell more opaque than tau, or
     denser than the mean) and `n_levels - 1` coarser any-child levels;
     `aabb` [2, 3] the grid box (tightened by `tighten`), `scene_aabb` the box it started from; `n_updates`.
@@ -185,6 +186,9 @@ class OccupancyGrid(nn.Module):
         x = self._cell_points(cells, jitter)
         sigma = torch.cat([density_fn(x[s:s + _EVAL_CHUNK]).reshape(-1).float() for s in range(0, x.shape[0], _EVAL_CHUNK)])
         sigma = torch.nan_to_num(sigma, nan=0.0, posinf=torch.finfo(torch.float32).max).clamp(min=0.0)
+        growth = self.marcher.step_growth(x, self.aabb, self.resolution)
+        if growth is not None:  # longer steps than the threshold's: as opaque as a density that much higher
+            sigma = sigma * growth
         fresh = scatter_max(cells, sigma, n)
         self.density = decayed_max(self.density.reshape(-1), fresh, self.decay).reshape(self.resolution)
         self.rebuild(step)
