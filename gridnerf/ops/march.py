@@ -22,20 +22,28 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
     limit > 0 takes at most that many samples a ray; with_resume adds resume [R] int32 to the result, the
     k of each ray's first sample left out by the limit (-1: none left), the next round's k_from.
     """
-    n, dev, dt = rays_o.shape[0], rays_o.device, rays_o.dtype
+    dev, dt = rays_o.device, rays_o.dtype
     rays_o = rays_o.contiguous()
     rays_d = rays_d.to(dt).contiguous()
     aabb = aabb.to(dt).contiguous()
     none = torch.empty(0, dtype=torch.int32, device=dev)  # the kernels' "no rounds": no fill in a training step
     head = [rays_o, rays_d, aabb, bitfield.contiguous(), levels, levels.shape[0], warp_scalar(step, dt),
             none if k_from is None else k_from.int().contiguous(), int(limit)]
+    return count_and_write(march_kernels.march_count, march_kernels.march_write, head, rays_o, capacity, with_resume)
+
+
+def count_and_write(count_kernel, write_kernel, head: list, rays_o: torch.Tensor, capacity: int | None,
+                    with_resume: bool):
+    """A march's two passes: count_kernel(head..., counts, resume) per ray, the packed buffers, then
+    write_kernel(head..., offsets, capacity, ray_indices, t_start, t_end) -> ops.march's results."""
+    n, dev = rays_o.shape[0], rays_o.device
     counts = alloc_output((n,), rays_o, torch.int32)
-    resume = alloc_output((n,), rays_o, torch.int32) if with_resume else none
+    resume = alloc_output((n,), rays_o, torch.int32) if with_resume else torch.empty(0, dtype=torch.int32, device=dev)
     if n:
-        launch(march_kernels.march_count, n, head, [counts, resume], dev)
+        launch(count_kernel, n, head, [counts, resume], dev)
     demand, capacity, offsets, ray_indices, t_start, t_end = packed_outputs(counts, rays_o, capacity)
     if n:
-        launch(march_kernels.march_write, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
+        launch(write_kernel, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
     if with_resume:
         return ray_indices, t_start, t_end, demand, resume
     return ray_indices, t_start, t_end, demand

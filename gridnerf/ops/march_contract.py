@@ -5,7 +5,7 @@ import torch
 
 from ..kernels import march_contract as kernels
 from .launch import alloc_output, launch
-from .march import packed_outputs
+from .march import count_and_write
 
 
 def _head(rays_o, rays_d, t_grid, aabb, bitfield, levels, k_from, limit):
@@ -27,18 +27,9 @@ def march_contract(rays_o, rays_d, t_grid, aabb, bitfield, levels, capacity: int
     Returns (ray_indices [S] int32, t_start [S], t_end [S], demand [] int64[, resume [R] int32]), with the
     capacity / rounds conventions of ops.march (k_from and resume count samples j of the t grid).
     """
-    n, dev = rays_o.shape[0], rays_o.device
-    head, none = _head(rays_o, rays_d, t_grid, aabb, bitfield, levels, k_from, limit)
-    counts = alloc_output((n,), rays_o, torch.int32)
-    resume = alloc_output((n,), rays_o, torch.int32) if with_resume else none
-    if n:
-        launch(kernels.march_contract_count, n, head, [counts, resume], dev)
-    demand, capacity, offsets, ray_indices, t_start, t_end = packed_outputs(counts, rays_o, capacity)
-    if n:
-        launch(kernels.march_contract_write, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
-    if with_resume:
-        return ray_indices, t_start, t_end, demand, resume
-    return ray_indices, t_start, t_end, demand
+    head, _ = _head(rays_o, rays_d, t_grid, aabb, bitfield, levels, k_from, limit)
+    return count_and_write(kernels.march_contract_count, kernels.march_contract_write, head, rays_o, capacity,
+                           with_resume)
 
 
 def march_contract_counts(rays_o, rays_d, t_grid, aabb, bitfield, levels) -> torch.Tensor:

@@ -24,22 +24,27 @@ def march_torch(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: i
     live = t1 > t0  # dead slots may sit at t = inf (rays missing the box): never index with them
     keep = live & occ[torch.where(live, (c[:, 0] * ry + c[:, 1]) * rz + c[:, 2], 0)]
     ray_idx, t0, t1 = ray_idx[keep].int(), t0[keep], t1[keep]
-    n = rays_o.shape[0]
-    resume = torch.full((n,), -1, dtype=torch.int32, device=rays_o.device)
-    if k_from is not None or limit > 0:
-        k = torch.round(t0 / step).long()
-        if k_from is not None:
-            after = k >= k_from.long()[ray_idx.long()]
-            ray_idx, t0, t1, k = ray_idx[after], t0[after], t1[after], k[after]
-        if limit > 0:
-            rays = torch.arange(n, device=ray_idx.device, dtype=ray_idx.dtype)
-            first = torch.searchsorted(ray_idx.contiguous(), rays)
-            rank = torch.arange(ray_idx.shape[0], device=ray_idx.device) - first[ray_idx.long()]
-            nxt = rank == limit
-            resume[ray_idx[nxt].long()] = k[nxt].int()
-            take = rank < limit
-            ray_idx, t0, t1 = ray_idx[take], t0[take], t1[take]
-    demand = torch.tensor(ray_idx.shape[0], dtype=torch.int64, device=rays_o.device)
+    k = torch.round(t0 / step).long() if k_from is not None or limit > 0 else None
+    return rounds_and_buffer(ray_idx, t0, t1, k, rays_o.shape[0], capacity, k_from, limit, with_resume)
+
+
+def rounds_and_buffer(ray_idx, t0, t1, k, n: int, capacity: int | None, k_from, limit: int, with_resume: bool):
+    """The twins' common tail: of the kept samples (ray_idx [S] int32 sorted, t0, t1 [S], k [S] their index
+    along the ray), those with k >= k_from[r] and the first `limit` a ray (resume [n]: the next one's k, -1
+    when none), then the buffer of `capacity` slots (dummy ray n, t = 0) -> ops.march's results."""
+    resume = torch.full((n,), -1, dtype=torch.int32, device=t0.device)
+    if k_from is not None:
+        after = k >= k_from.long().to(k.device)[ray_idx.long()]
+        ray_idx, t0, t1, k = ray_idx[after], t0[after], t1[after], k[after]
+    if limit > 0:
+        rays = torch.arange(n, device=ray_idx.device, dtype=ray_idx.dtype)
+        first = torch.searchsorted(ray_idx.contiguous(), rays)
+        rank = torch.arange(ray_idx.shape[0], device=ray_idx.device) - first[ray_idx.long()]
+        nxt = rank == limit
+        resume[ray_idx[nxt].long()] = k[nxt].int()
+        take = rank < limit
+        ray_idx, t0, t1 = ray_idx[take], t0[take], t1[take]
+    demand = torch.tensor(ray_idx.shape[0], dtype=torch.int64, device=t0.device)
     if capacity is not None:
         s, pad = min(ray_idx.shape[0], capacity), max(0, capacity - ray_idx.shape[0])
         ray_idx = torch.cat([ray_idx[:s], ray_idx.new_full((pad,), n)])

@@ -6,6 +6,7 @@ import torch
 
 from ..contraction import contract
 from ..sampling import contract_samples
+from .march import rounds_and_buffer
 from .occupancy import cell_of_points_torch, unpack_bits_torch
 
 
@@ -26,20 +27,5 @@ def march_contract_torch(rays_o, rays_d, t_grid, aabb, bitfield, levels, capacit
     cells = cell_of_points_torch(torch.where(live[:, None], c, 0.0), aabb.to(rays_o), (rx, ry, rz))
     occ = unpack_bits_torch(bitfield, rx * ry * rz)
     keep = live & occ[(cells[:, 0] * ry + cells[:, 1]) * rz + cells[:, 2]]
-    if k_from is not None:
-        keep &= j >= k_from.long().to(j.device)[ray_idx]
     ray_idx, t0, t1, j = ray_idx[keep].int(), t0[keep], t1[keep], j[keep]
-    resume = torch.full((n,), -1, dtype=torch.int32, device=rays_o.device)
-    if limit > 0:
-        first = torch.searchsorted(ray_idx.contiguous(), torch.arange(n, device=ray_idx.device, dtype=ray_idx.dtype))
-        rank = torch.arange(ray_idx.shape[0], device=ray_idx.device) - first[ray_idx.long()]
-        nxt = rank == limit
-        resume[ray_idx[nxt].long()] = j[nxt].int()
-        take = rank < limit
-        ray_idx, t0, t1 = ray_idx[take], t0[take], t1[take]
-    demand = torch.tensor(ray_idx.shape[0], dtype=torch.int64, device=rays_o.device)
-    if capacity is not None:
-        s, pad = min(ray_idx.shape[0], capacity), max(0, capacity - ray_idx.shape[0])
-        ray_idx = torch.cat([ray_idx[:s], ray_idx.new_full((pad,), n)])
-        t0, t1 = torch.cat([t0[:s], t0.new_zeros(pad)]), torch.cat([t1[:s], t1.new_zeros(pad)])
-    return (ray_idx, t0, t1, demand, resume) if with_resume else (ray_idx, t0, t1, demand)
+    return rounds_and_buffer(ray_idx, t0, t1, j, n, capacity, k_from, limit, with_resume)
