@@ -239,6 +239,27 @@ class DirLock:
             return self
         raise LockHeld(self.folder, None, None)
 
+    def holder(self) -> tuple[int | None, str | None] | None:
+        """(pid, started) of the live process holding the lock (this one's own included), or None; takes
+        nothing and removes nothing (a stale file stays for acquire() to take over). Without fcntl: None."""
+        if fcntl is None:
+            return None
+        try:
+            fd = os.open(self.path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        except OSError:
+            return None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except OSError as e:
+                if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    return self._read(fd)
+                return None
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            return None
+        finally:
+            os.close(fd)
+
     @staticmethod
     def _read(fd: int) -> tuple[int | None, str | None]:
         try:

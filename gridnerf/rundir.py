@@ -16,6 +16,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -94,6 +95,7 @@ class RunDir:
             raise GridNerfError(f"{p}: exists and is not a directory; choose another --out")
         if not p.exists() or not any(c.name != LOCK_NAME for c in p.iterdir()):
             return "new"
+        self._refuse_if_being_written()
         if not self.holds_run():
             raise GridNerfError(f"{p}: not empty and not a gridnerf run (no {CONFIG}); choose another --out")
         try:
@@ -107,6 +109,14 @@ class RunDir:
         if not resume:
             raise GridNerfError(f"{p}: already holds this run; pass --resume to continue it or choose another --out")
         return "resume" if self.has_checkpoint() else "new"
+
+    def _refuse_if_being_written(self) -> None:
+        """GridNerfError 'RUN is being written by pid N (started ...)' when another live process holds RUN's
+        lock: that, not what the folder holds so far, is why a second writer must stop (a run being made
+        looks complete or half-made depending on the moment)."""
+        held = DirLock(self.path).holder()
+        if held is not None and held[0] != os.getpid():
+            raise GridNerfError(str(LockHeld(self.path, *held)))
 
     # ------------------------------------------------------------------ writing
 

@@ -76,6 +76,8 @@ def _command(name: str, run: Path) -> tuple[list, Path]:
     """(argv, the folder it locks) of a command writing into run."""
     return {
         "train-new": (["train", *TINY, "--steps", "5", "--out", run], run),
+        # a run that exists (without --resume): being written is the reason given, not what it holds so far
+        "train-existing": (["train", *TINY, "--steps", "5", "--out", run], run),
         "train-resume": (["train", "--no-progress", "--out", run, "--resume", "--steps", "25"], run),
         "distill": (["distill", run, "--steps", "1", "--eval-pairs", "16"], run),
         "relight": (["relight", run, "--light", "dir:45,30", "--visibility", "march", "--max-views", "1"],
@@ -84,7 +86,7 @@ def _command(name: str, run: Path) -> tuple[list, Path]:
     }[name]
 
 
-@pytest.mark.parametrize("name", ["train-new", "train-resume", "distill", "relight", "render"])
+@pytest.mark.parametrize("name", ["train-new", "train-existing", "train-resume", "distill", "relight", "render"])
 def test_second_writer_is_refused_and_touches_nothing(run, tmp_path, name):
     if name == "train-new":
         run = tmp_path / "fresh"  # an empty folder whose lock another process holds
