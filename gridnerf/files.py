@@ -240,25 +240,16 @@ class DirLock:
         raise LockHeld(self.folder, None, None)
 
     def holder(self) -> tuple[int | None, str | None] | None:
-        """(pid, started) of the live process holding the lock (this one's own included), or None; takes
-        nothing and removes nothing (a stale file stays for acquire() to take over). Without fcntl: None."""
-        if fcntl is None:
-            return None
+        """(pid, started) the lock file names when that process is alive (this one included), else None.
+        Takes no lock (a probe holding even a shared one could make a concurrent acquire() fail) and
+        removes nothing (a stale file stays for acquire() to take over). A hint for messages only:
+        acquire() stays the authority."""
         try:
-            fd = os.open(self.path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+            text = self.path.read_text(encoding="utf-8", errors="replace")
         except OSError:
             return None
-        try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-            except OSError as e:
-                if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                    return self._read(fd)
-                return None
-            fcntl.flock(fd, fcntl.LOCK_UN)
-            return None
-        finally:
-            os.close(fd)
+        pid, started = _lock_info(text)
+        return (pid, started) if pid is not None and _alive(pid) else None
 
     @staticmethod
     def _read(fd: int) -> tuple[int | None, str | None]:
