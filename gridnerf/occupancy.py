@@ -32,7 +32,8 @@ class OccupancyGrid(nn.Module):
 
     Buffers: `density` [X, Y, Z] float32, the decayed maximum of sigma at jittered points per cell (UNSEEN for
     cells no camera sees; in contracted space sigma times how much longer than `step` the cell's samples can
-    be, marcher.step_growth, so the threshold below stays a bound on one sample's opacity); `bitfield` [bytes] uint8, cells with density > `threshold` [1] = min(mean density,
+    be, marcher.step_growth, so the threshold below stays a bound on one sample's opacity); `bitfield`
+    [bytes] uint8, cells with density > `threshold` [1] = min(mean density,
     density_threshold(tau, step)) (gridnerf.occupancy_rule: a step through the cell more opaque than tau, or
     denser than the mean) and `n_levels - 1` coarser any-child levels;
     `aabb` [2, 3] the grid box (tightened by `tighten`), `scene_aabb` the box it started from; `n_updates`.
