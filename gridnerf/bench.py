@@ -160,7 +160,7 @@ def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress
 
     def count(tr, loss):
         samples.step()
-        rays[0] += tr.budget.rays if tr.budget is not None else cfg.train.batch_rays
+        rays[0] += tr.budget.last_rays if tr.budget is not None else cfg.train.batch_rays
         if on_step is not None:
             on_step(tr)
 

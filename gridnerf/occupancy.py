@@ -400,6 +400,7 @@ class SampleBudget:
         self.min_rays = min(min_rays, max_rays)
         self.granule = granule
         self.rays, self.capacity = max_rays, max_samples
+        self.last_rays = max_rays  # the rays of the step record() saw last (what progress counters add up)
         self._host = None
         self._event = None
         self._pending_rays = 0
@@ -414,6 +415,7 @@ class SampleBudget:
         if self._event is not None:
             self._event.record()
         self._pending_rays = n_rays
+        self.last_rays = n_rays
 
     def plan(self) -> tuple[int, int]:
         """(rays, buffer capacity) for the next step."""

@@ -98,7 +98,7 @@ class Progress:
         step = trainer.global_step
         self.samples.step()
         budget = getattr(trainer, "budget", None)
-        self.rays += budget.rays if budget is not None else trainer.cfg.train.batch_rays
+        self.rays += budget.last_rays if budget is not None else trainer.cfg.train.batch_rays
         self.bar.update(step - self.bar.n)
         if step % self.log_every == 0 or step >= self.total:
             self.report(loss)

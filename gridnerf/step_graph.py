@@ -6,9 +6,12 @@ StepGraph knows nothing of the trainer: it is given the step as a callable (`dev
 A graph replay launches the step's ~140 kernels at once (session 3's H100 step was launch-bound: 10 ms of
 host time for 4 ms of GPU work; since launches are recorded, the graph gains 5-12% on lego, session 6).
 A graph freezes shapes and addresses, so:
-- the ray count and the sample buffer are fixed at capture (the budget's plan, with headroom); when the
-  plan needs fewer rays or more samples the graph is dropped, the eager step adapts and a later step
-  captures again;
+- the ray count and the sample buffer are fixed at capture (the budget's plan, with headroom). A graph
+  replays while the plan stays near its ray count (graph_fits_plan: up to RAY_GROWTH x more rays planned,
+  and as long as its buffer holds the samples its rays are expected to need); otherwise it is dropped, the
+  eager step adapts and a later step captures at the new plan. The plan moves most while the occupancy
+  grid prunes early on, so a few captures per run are normal; the trainer counts the rays a step really
+  ran (its batch's length), not the plan's;
 - the grid and the optimiser are read by address: upsampling replaces them, so the graph is dropped;
 - the occupancy bitfield is replaced by every update: it is copied into the captured buffer before a
   replay (a tightened box changes its shape and drops the graph);
@@ -27,8 +30,19 @@ from typing import Callable
 import torch
 
 GRAPH_HEADROOM = 1.25   # sample buffer of a captured step, over the capacity the budget planned
-MAX_CAPTURES = 16       # past this many captures in one run, stay eager (the plan keeps moving)
+RAY_GROWTH = 1.3        # recapture once the plan allows this many times the captured graph's rays
+MAX_CAPTURES = 24       # past this many captures in one run, stay eager (the plan keeps moving)
 EAGER_BEFORE_CAPTURE = 2  # eager steps after a change: the optimiser's state must exist before capture
+
+
+def graph_fits_plan(graph_rays: int, graph_capacity: int, n_rays: int, capacity: int) -> bool:
+    """Whether a graph captured with graph_rays rays and a graph_capacity sample buffer may run a step the
+    budget planned as n_rays rays in a buffer of `capacity` samples (sized for n_rays with headroom): its own
+    rays need about capacity * graph_rays / n_rays of buffer, and a plan past RAY_GROWTH x its rays is worth
+    a new capture (a bigger batch)."""
+    if n_rays <= 0 or n_rays > RAY_GROWTH * graph_rays:
+        return False
+    return capacity * graph_rays <= graph_capacity * n_rays
 
 
 def unsupported_reason(enabled: bool, device: torch.device, has_estimator: bool,
@@ -60,12 +74,12 @@ class GraphedStep:
     budget: object
     generator: torch.Generator
     device: torch.device
-    full_batch: int
 
 
 class StepGraph:
     """step(n_rays, capacity) -> (rays_o, rays_d, RenderOutput, loss) of one training step, replayed from
-    a CUDA graph when the captured one still fits, else run eagerly (capturing when it may)."""
+    a CUDA graph when the captured one still fits, else run eagerly (capturing when it may). A replay runs
+    the graph's own ray count, which may differ from n_rays: rays_o's length is the step's."""
 
     def __init__(self, spec: GraphedStep):
         self.spec = spec
@@ -87,7 +101,7 @@ class StepGraph:
 
     def _fits(self, n_rays: int, capacity: int) -> bool:
         refs = self._current_refs()
-        return (n_rays == self.rays and capacity <= self.capacity and len(refs) == len(self._refs)
+        return (graph_fits_plan(self.rays, self.capacity, n_rays, capacity) and len(refs) == len(self._refs)
                 and all(a is b for a, b in zip(refs, self._refs))
                 and self.spec.estimator.bitfield.shape == self._bitfield.shape)
 
@@ -97,8 +111,8 @@ class StepGraph:
         self.eager_steps = 0
 
     def _may_capture(self, n_rays: int) -> bool:
-        return (self.failure is None and self.captures < MAX_CAPTURES and n_rays == self.spec.full_batch
-                and self.eager_steps >= EAGER_BEFORE_CAPTURE and self.spec.ready())
+        return (self.failure is None and self.captures < MAX_CAPTURES and self.eager_steps >= EAGER_BEFORE_CAPTURE
+                and self.spec.ready())
 
     def step(self, n_rays: int, capacity: int):
         if self.graph is not None and not self._fits(n_rays, capacity):

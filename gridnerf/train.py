@@ -143,7 +143,7 @@ class Trainer:
         return GraphedStep(device_step=lambda n: me()._device_step(n), refs=refs,
                            ready=lambda: me().global_step >= me().estimator.warmup_steps,
                            estimator=self.estimator, budget=self.budget, generator=self.generator,
-                           device=self.device, full_batch=self.cfg.train.batch_rays)
+                           device=self.device)
 
     def _resolution_schedule(self) -> list[tuple[int, int]]:
         """[(step, resolution)]: geometric growth from initial_resolution to resolution."""
@@ -271,8 +271,8 @@ class Trainer:
             o, d, out, loss = self.step_graph.step(n_rays, capacity)
         else:
             o, d, out, loss = self._device_step(n_rays)
-        if self.budget is not None:
-            self.budget.record(self.estimator.demand, n_rays)
+        if self.budget is not None:  # a replayed graph runs its own ray count: the batch's length says it
+            self.budget.record(self.estimator.demand, o.shape[0])
         if self.visibility is not None:  # joint distillation: stop-gradient, its own optimiser and RNG
             self.visibility.after_step(self, o, d, out)
         self.global_step += 1

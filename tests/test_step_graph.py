@@ -8,6 +8,7 @@ import torch
 from gridnerf.config import Config
 from gridnerf.scenes.procedural import make_procedural_scene
 from gridnerf.occupancy import SampleBudget
+from gridnerf.step_graph import RAY_GROWTH, graph_fits_plan
 from gridnerf.train import Trainer
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
@@ -47,6 +48,17 @@ def train_reporting(trainer, **kwargs):
 def test_cpu_trainer_builds_no_graph(scene):
     trainer = Trainer(small_config("cpu", True), scene)
     assert trainer.step_graph is None and trainer.step_graph_reason == "not on CUDA"
+
+
+def test_graph_fits_a_plan_near_its_rays_whose_samples_its_buffer_holds():
+    # captured at 1000 rays with a 25 000-sample buffer (planned: 20 000 for 1000 rays, x 1.25)
+    assert graph_fits_plan(1000, 25_000, 1000, 20_000)
+    assert graph_fits_plan(1000, 25_000, 1200, 24_000)       # more rays planned, same samples a ray
+    assert not graph_fits_plan(1000, 25_000, int(RAY_GROWTH * 1000) + 1, 26_000)  # recapture: a bigger batch
+    assert graph_fits_plan(1000, 25_000, 900, 22_000)        # fewer rays: ~24 400 samples for the graph's 1000
+    assert not graph_fits_plan(1000, 25_000, 900, 23_000)    # ~25 600 would overflow its buffer
+    assert not graph_fits_plan(1000, 25_000, 500, 20_000)    # twice the samples a ray
+    assert not graph_fits_plan(1000, 25_000, 0, 0)
 
 
 @pytest.fixture
@@ -165,3 +177,24 @@ def test_failure_chain_names_the_first_cause_first():
         reason = failure_chain(err)
     assert reason == ("RuntimeError: operation not permitted when stream is capturing | then "
                       "RuntimeError: CUDA error: operation failed due to a previous error during capture")
+
+
+@cuda
+def test_cuda_graph_captures_a_batch_the_sample_budget_cut(scene):
+    """A sample budget too small for the full batch plans fewer rays: the graph captures at that plan and
+    replays; the budget and the progress counters read the rays a replay ran."""
+    cfg = small_config("cuda", True)
+    cfg.occupancy.max_samples = 1 << 13
+    cfg.field.upsample_steps = []
+    trainer = Trainer(cfg, scene)
+    rays = []
+    train_reporting(trainer, steps=120, callback=lambda tr, loss: rays.append(tr.budget.last_rays))
+    sg = trainer.step_graph
+    summary = sg.summary()
+    assert summary["failure"] is None and sg.graph is not None, summary
+    assert summary["rays"] < cfg.train.batch_rays and summary["replays"] >= 60, summary
+    assert summary["captures"] <= 8, summary  # the plan settles: no capture every few steps
+    replays = sg.replays
+    trainer.step()
+    assert sg.replays == replays + 1 and trainer.budget.last_rays == sg.rays, summary
+    assert rays[-1] == sg.rays

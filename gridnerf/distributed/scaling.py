@@ -32,7 +32,7 @@ def _scaling_worker(cfg: Config, budgets: list[float], eval_views: int) -> dict:
 
     def counter(t, loss):
         nonlocal samples
-        count["rays"] += t.budget.rays if t.budget is not None else t.cfg.train.batch_rays
+        count["rays"] += t.budget.last_rays if t.budget is not None else t.cfg.train.batch_rays
         if t.estimator is not None:
             samples = samples + torch.clamp(t.estimator.demand, max=t.estimator.capacity)
 
