@@ -7,7 +7,9 @@ with a cameras.bin or cameras.txt (and images.bin / images.txt beside it). The b
 is given; a model without points3D gets the box of the camera centres grown by its largest side each way.
 
 capture_transforms makes the transforms.json of `gridnerf import colmap` and `process` from a model: the same
-dict load_colmap loads, plus that box as its "aabb" key, so that the file loads to the same cameras and box.
+dict load_colmap loads, plus that box as its "aabb" key, so that the file loads to the same cameras, box and
+per-view depth bounds (colmap_to_transforms' "depth_bounds", which scene.space = "ndc" needs). points3D is
+read once for both.
 The loaders read images only from inside a transforms.json's folder (resolve_image refuses '../' paths), so
 photographs kept elsewhere are reached through a relative symlink FOLDER/images (image_link).
 """
@@ -22,7 +24,7 @@ import numpy as np
 
 from ..files import atomic_write_bytes
 from .blender import data_error
-from .colmap import colmap_to_transforms, model_file, read_cameras, read_points3d
+from .colmap import ColmapPoints, colmap_to_transforms, model_file, read_cameras, read_points3d
 from .nerfstudio import load_nerfstudio
 from .types import SceneData
 
@@ -39,11 +41,18 @@ def find_colmap_model(root) -> Path | None:
     return None
 
 
-def capture_box(model_dir, transforms: dict, percentile: float = 1.0, margin: float = 0.1) -> np.ndarray:
-    """[2, 3] box of a COLMAP capture in its world frame (see the module docstring)."""
-    model_dir = Path(model_dir)
-    files = [model_dir / f"points3D{e}" for e in (".bin", ".txt") if (model_dir / f"points3D{e}").is_file()]
-    pts = read_points3d(files[0]).xyz if files else np.zeros((0, 3))
+def model_points(model_dir) -> ColmapPoints | None:
+    """The model's points3D.bin (else points3D.txt), or None when it has neither."""
+    files = [Path(model_dir) / f"points3D{e}" for e in (".bin", ".txt") if (Path(model_dir) / f"points3D{e}").is_file()]
+    return read_points3d(files[0]) if files else None
+
+
+def capture_box(model_dir, transforms: dict, percentile: float = 1.0, margin: float = 0.1,
+                points: ColmapPoints | None = None) -> np.ndarray:
+    """[2, 3] box of a COLMAP capture in its world frame (see the module docstring); points: the model's
+    points3D when already read."""
+    points = model_points(model_dir) if points is None else points
+    pts = points.xyz if points is not None else np.zeros((0, 3))
     if len(pts) >= 8:
         lo, hi = np.percentile(pts, percentile, 0), np.percentile(pts, 100.0 - percentile, 0)
         pad = margin * (hi - lo) + 1e-6 * max(1.0, float(np.abs(pts).max()))
@@ -64,8 +73,9 @@ def load_colmap(root, *, aabb=None, **kwargs) -> SceneData:
     if not images.is_dir():
         raise data_error(images, f"images folder not found (the photographs of the COLMAP model in {model} "
                                  "are read from here)")
-    meta = colmap_to_transforms(model, images, relative_to=root)
-    box = capture_box(model, meta) if aabb is None else aabb
+    points = model_points(model)
+    meta = colmap_to_transforms(model, images, relative_to=root, points=points)
+    box = capture_box(model, meta, points=points) if aabb is None else aabb
     return load_nerfstudio(meta, root=root, origin=model, aabb=box, **kwargs)
 
 
@@ -122,14 +132,15 @@ def make_image_link(link, images_dir, seen_from=None) -> None:
 def capture_transforms(model_dir, images_dir, out_file, link=None) -> dict:
     """The transforms.json dict of a COLMAP model (colmap_to_transforms: file paths relative to out_file's
     folder, through `link` (image_link's) when given) with the capture's box as "aabb" (capture_box)."""
+    points = model_points(model_dir)
     if link is None:
-        meta = colmap_to_transforms(model_dir, images_dir, relative_to=Path(out_file).parent)
+        meta = colmap_to_transforms(model_dir, images_dir, relative_to=Path(out_file).parent, points=points)
     else:
-        meta = colmap_to_transforms(model_dir, images_dir, relative_to=images_dir)
+        meta = colmap_to_transforms(model_dir, images_dir, relative_to=images_dir, points=points)
         rel = Path(os.path.relpath(os.path.abspath(link), os.path.abspath(Path(out_file).parent)))
         for f in meta["frames"]:
             f["file_path"] = (rel / f["file_path"]).as_posix()
-    meta["aabb"] = capture_box(model_dir, meta).tolist()
+    meta["aabb"] = capture_box(model_dir, meta, points=points).tolist()
     return meta
 
 

@@ -1,6 +1,8 @@
 """COLMAP sparse models (numpy): read and write cameras / images / points3D in the binary (.bin) and text
 (.txt) formats of https://colmap.github.io/format.html, and convert a model to a nerfstudio-style
-transforms.json dict.
+transforms.json dict. Its frames carry gridnerf's own key "depth_bounds": [near, far], the 0.1 / 99.9
+percentiles of the camera-space depths of the points the image sees (LLFF's imgs2poses), in the units of
+transform_matrix (COLMAP's: nothing is rescaled), on every frame or on none (see view_depth_bounds).
 
 Conventions: quaternions are COLMAP's (qw, qx, qy, qz) world-to-camera rotations, the camera frame is
 OpenCV's (x right, y down, looking down +z) and pixel centres sit at +0.5, as in gridnerf.rays. Only the
@@ -403,13 +405,52 @@ def nerfstudio_intrinsics(cam: ColmapCamera) -> dict:
             "camera_model": "PINHOLE" if cam.model.endswith("PINHOLE") else "OPENCV"}
 
 
-def colmap_to_transforms(model_dir, images_dir, *, relative_to=None) -> dict:
+OUTLIER_POINTS = 2  # the nearest and farthest points a view sees that its bounds always leave out
+
+
+def view_depth_bounds(images: dict[int, ColmapImage], points: ColmapPoints, min_points: int = 5) -> dict:
+    """{image_id: (near, far)}: np.percentile's (linear) 0.1 / 99.9 percentiles of the positive camera z
+    (R(qvec) X + t) of the points whose track holds the image (once each), where at least min_points are
+    and near < far. The percentiles' ranks are kept OUTLIER_POINTS from either end: a model of a few
+    hundred points a view (COLMAP on small photos) has stray points a few units from a camera, which the
+    0.1 percentile would take for the near bound (fern images_16: 6.2 against 17-19 for the other views),
+    and NDC's near plane is the smallest near bound. Vectorised over the track entries; entries naming an
+    absent image are ignored."""
+    ids, tracks, m = np.array(sorted(images), np.int64), np.asarray(points.tracks, np.int64).reshape(-1, 2), len(points)
+    if not len(ids) or not len(tracks):
+        return {}
+    row = np.minimum(np.searchsorted(ids, tracks[:, 0]), len(ids) - 1)
+    keep = ids[row] == tracks[:, 0]
+    pair = np.sort(row[keep] * m + np.repeat(np.arange(m), points.track_lengths)[keep])
+    pair = pair[np.append(True, pair[1:] != pair[:-1])[:len(pair)]]  # = np.unique, ~20x faster (numpy 2.4)
+    row, owner = pair // m, pair % m
+    rz = np.stack([np.append(qvec_to_rotmat(images[i].qvec)[2], images[i].tvec[2]) for i in ids])  # [I, 4]
+    z = np.einsum("ij,ij->i", rz[row, :3], points.xyz[owner]) + rz[row, 3]
+    front = np.isfinite(z) & (z > 0)
+    row, z = row[front], z[front]
+    order = np.argsort(z)
+    order = order[np.argsort(row[order], kind="stable")]  # by row, then z (= np.lexsort, 2x faster)
+    row, z = row[order], z[order]
+    n = np.bincount(row, minlength=len(ids))
+    have = np.flatnonzero(n >= max(min_points, 2 * OUTLIER_POINTS + 1))
+    last = n[have] - 1
+    at = np.stack([np.maximum(0.001 * last, OUTLIER_POINTS), np.minimum(0.999 * last, last - OUTLIER_POINTS)])  # [2, K]
+    lo = np.floor(at).astype(np.int64)
+    first = (np.cumsum(n) - n)[have]
+    a, b = z[first + lo], z[first + np.minimum(lo + 1, n[have] - 1)]
+    near, far = a + (b - a) * (at - lo)
+    return {int(ids[k]): (float(x), float(y)) for k, x, y in zip(have, near, far) if x < y}
+
+
+def colmap_to_transforms(model_dir, images_dir, *, relative_to=None, points: ColmapPoints | None = None) -> dict:
     """A COLMAP model folder (cameras and images, .bin or .txt) -> nerfstudio-style transforms.json dict.
 
     transform_matrix: OpenGL camera-to-world, i.e. inv([R | t]) with the camera's y and z axes negated; the
     world frame is COLMAP's (nerfstudio's optional world axis swap is not applied). Intrinsics are top-level
     when every image shares one camera, else per frame. file_path: posix path of images_dir/NAME relative to
     relative_to (default images_dir's parent, where transforms.json belongs). Frames sorted by name.
+    depth_bounds (view_depth_bounds of points, default the model's points3D) go on every frame when every
+    image has them, else on none, so that the dict always loads (the loader refuses a partial set).
     """
     model_dir, images_dir = Path(model_dir), Path(images_dir)
     cam_path, img_path = model_file(model_dir, "cameras"), model_file(model_dir, "images")
@@ -428,6 +469,10 @@ def colmap_to_transforms(model_dir, images_dir, *, relative_to=None) -> dict:
         if not (np.isfinite(im.qvec).all() and np.isfinite(im.tvec).all() and np.linalg.norm(im.qvec) > 1e-12):
             raise data_error(img_path, f"image {im.name} has a non-finite or zero pose")
     intr = {cid: nerfstudio_intrinsics(cameras[cid]) for cid in used}
+    if points is None and any((model_dir / f"points3D{e}").is_file() for e in (".bin", ".txt")):
+        points = read_points3d(model_file(model_dir, "points3D"))
+    bounds = view_depth_bounds(images, points) if points is not None else {}
+    bounds = bounds if len(bounds) == len(images) else {}
     root = os.path.abspath(relative_to if relative_to is not None else images_dir.parent)
     frames = []
     for im in sorted(images.values(), key=lambda im: im.name):
@@ -437,6 +482,8 @@ def colmap_to_transforms(model_dir, images_dir, *, relative_to=None) -> dict:
         c2w[:3, 1:3] *= -1  # OpenCV camera axes (y down, z forward) -> OpenGL (y up, z backward)
         rel = Path(os.path.relpath(os.path.abspath(images_dir / im.name), root)).as_posix()
         frame = {"file_path": rel, "transform_matrix": c2w.tolist(), "colmap_im_id": im.image_id}
+        if bounds:
+            frame["depth_bounds"] = list(bounds[im.image_id])
         frames.append({**frame, **intr[im.camera_id]} if len(used) > 1 else frame)
     out = dict(intr[used[0]]) if len(used) == 1 else {}
     models = {v["camera_model"] for v in intr.values()}

@@ -14,7 +14,6 @@ Conventions chosen here:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,17 +23,7 @@ from ..errors import DataError
 from ..files import UnsafeFile, check_regular
 from .blender import (FLOAT32_MAX, IMAGE_EXTENSIONS, JSON_LIMIT, background_colour, box_tensor, check_downscale, check_size, data_error,
                       evenly_spaced, read_image)
-from .types import Cameras, SceneData, Split
-
-
-@dataclass
-class LlffScene(SceneData):
-    """SceneData plus LLFF's depth bounds [N, 2] (near, far) of each split's views, in world units, and the
-    similarity world_from_file [4, 4] float64 applied to the file's world frame."""
-
-    train_bounds: torch.Tensor | None = None
-    test_bounds: torch.Tensor | None = None
-    world_from_file: torch.Tensor | None = None
+from .types import Cameras, LlffScene, Split
 
 
 def read_poses_bounds(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -21,6 +21,10 @@ Conventions chosen here:
   OPENCV with OPENCV_FISHEYE are refused.
 - Splits: train_filenames / test_filenames (and val_filenames) when present; otherwise frames sorted by
   file_path go every 8th (index 0, 8, ...) to test, the rest to train (the nerfstudio / mip-NeRF rule).
+- Depth bounds: a per-frame "depth_bounds" [near, far] (gridnerf's key, written by `gridnerf import colmap`
+  and `process`: distances along the view axis, in the file's units) on every frame makes an LlffScene whose
+  train_bounds / test_bounds are scaled by `scale` like the positions (the offset moves no distance), as
+  scene.space = "ndc" needs; on some frames only, or not two finite numbers 0 < near < far, it is refused.
 """
 from __future__ import annotations
 
@@ -33,10 +37,10 @@ import torch
 
 from ..distortion import coeffs_from_transforms
 from ..errors import DataError
-from .blender import (area_downscale, background_colour, box_tensor, check_downscale, check_intrinsics, check_size,
-                      data_error, evenly_spaced, frames_of, parse_c2w, positive_number, read_image, read_json, require,
-                      resolve_image, stack_alpha, train_alpha)
-from .types import Cameras, SceneData, Split
+from .blender import (FLOAT32_MAX, area_downscale, background_colour, box_tensor, check_downscale, check_intrinsics,
+                      check_size, data_error, evenly_spaced, frames_of, parse_c2w, positive_number, read_image,
+                      read_json, require, resolve_image, stack_alpha, train_alpha)
+from .types import Cameras, LlffScene, SceneData, Split
 
 NGP_SCALE = 0.33
 NGP_OFFSET = (0.5, 0.5, 0.5)
@@ -128,6 +132,29 @@ def _file_box(box, path: Path) -> list[list[float]]:
     return out
 
 
+def _depth_bounds(frames: list[dict], where: list[str], path: Path, scale: float) -> np.ndarray | None:
+    """[F, 2] float64 (near, far) of every frame's "depth_bounds" times scale, None when no frame has one;
+    DataError when only some frames have one or one is not [near, far] with 0 < near < far, finite."""
+    has = ["depth_bounds" in f for f in frames]
+    if not any(has):
+        return None
+    if not all(has):
+        i = has.index(False)
+        raise data_error(path, f"{where[i]} ({frames[i]['file_path']}) has no 'depth_bounds' but {sum(has)} of "
+                               f"{len(frames)} frames do: give every frame [near, far] or none")
+    out = []
+    for f, at in zip(frames, where):
+        b = f["depth_bounds"]
+        numbers = isinstance(b, list) and len(b) == 2 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in b)
+        near, far = [float(v) * scale for v in b] if numbers else (0.0, 0.0)
+        if not (0 < near < far <= FLOAT32_MAX and 0 < np.float32(near) < np.float32(far)):
+            raise data_error(path, f"{at} ({f['file_path']}): 'depth_bounds' must be [near, far], two finite "
+                                   f"numbers with 0 < near < far (in float32, after the file's scale), not {b!r}")
+        out.append([near, far])
+    return np.array(out, np.float64)
+
+
 def _split_indices(meta: dict, keys: list[str], root: Path, path: Path, test_every: int) -> dict:
     """{'train': [...], 'test': [...], and 'val' when listed}: indices into frames sorted by file_path."""
     present = [s for s in ("train", "test", "val") if f"{s}_filenames" in meta]
@@ -192,6 +219,8 @@ def load_nerfstudio(source, *, root=None, origin=None, background: str = "white"
     where = [f"frame {i}" for i in order]
     keys = [str(f["file_path"]) for f in frames]
     transform = _scale_offset(meta, path)
+    bounds = _depth_bounds(frames, where, path, 1.0 if transform is None else transform[0])
+    split_bounds = {}  # split -> its views' bounds [N, 2] float32 (or None), filled by load
 
     def load(split: str, idx: list[int]) -> Split:
         if not idx:
@@ -217,6 +246,7 @@ def load_nerfstudio(source, *, root=None, origin=None, background: str = "white"
         check_intrinsics(torch.tensor(intr, dtype=torch.float32) / downscale, [keys[i] for i in idx], path)
         cams = Cameras(torch.stack(c2ws), torch.tensor(intr, dtype=torch.float32) / downscale,
                        images[0].shape[1], images[0].shape[0], model, coeffs)
+        split_bounds[split] = None if bounds is None else torch.from_numpy(bounds[idx]).float()
         return Split(torch.from_numpy(np.stack(images)), cams, [keys[i] for i in idx], stack_alpha(alphas))
 
     splits = _split_indices(meta, keys, root, path, test_every)
@@ -227,6 +257,14 @@ def load_nerfstudio(source, *, root=None, origin=None, background: str = "white"
         default_box = ((-0.5 * a / NGP_SCALE,) * 3, (0.5 * a / NGP_SCALE,) * 3)
     else:
         default_box = ((0.5 - 0.5 * a,) * 3, (0.5 + 0.5 * a,) * 3)
-    return SceneData(name=root.resolve().name, train=load("train", splits["train"]), test=load("test", splits["test"]),
-                     aabb=box_tensor(aabb, default_box), background=bg,
-                     val=load("val", splits["val"]) if "val" in splits else None)
+    scene = dict(name=root.resolve().name, train=load("train", splits["train"]), test=load("test", splits["test"]),
+                 aabb=box_tensor(aabb, default_box), background=bg,
+                 val=load("val", splits["val"]) if "val" in splits else None)
+    if bounds is None:
+        return SceneData(**scene)
+    world_from_file = torch.eye(4, dtype=torch.float64)
+    if transform is not None:
+        world_from_file[:3, :3] *= transform[0]
+        world_from_file[:3, 3] = transform[1].double()
+    return LlffScene(**scene, train_bounds=split_bounds["train"], test_bounds=split_bounds["test"],
+                     world_from_file=world_from_file)

@@ -1,4 +1,4 @@
-"""Plain containers shared by every loader: cameras, image splits and a scene."""
+"""Plain containers shared by every loader: cameras, image splits and a scene (with depth bounds)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -59,3 +59,14 @@ class SceneData:
     aabb: torch.Tensor
     background: torch.Tensor
     val: Split | None = None
+
+
+@dataclass
+class LlffScene(SceneData):
+    """SceneData plus per-view depth bounds [N, 2] float32 (near, far) of each split's views, in world units
+    (LLFF's poses_bounds.npy, a transforms.json's "depth_bounds"), and the similarity world_from_file [4, 4]
+    float64 applied to the file's world frame (p_world = world_from_file @ [p_file, 1])."""
+
+    train_bounds: torch.Tensor | None = None
+    test_bounds: torch.Tensor | None = None
+    world_from_file: torch.Tensor | None = None
