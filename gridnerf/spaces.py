@@ -5,6 +5,9 @@
 - "ndc" (forward-facing captures, LLFF): NeRF's normalised device coordinates (rays.ndc_rays), one map for
   every camera: the training cameras' mean focal and their image size, the near plane at 0.75 x the smallest
   near bound of the training views (NeRF's near = 1 after the LLFF loader's 1 / (0.75 min near) rescale).
+  World rays first enter the frame of the cameras' average pose (forward_frame: LLFF's recentring, the
+  identity for an LLFF folder, which the loader recentres), so a capture in any world frame (COLMAP's
+  cameras look along +z) maps as long as every view looks to the same side.
   From there the box machinery runs unchanged on the hull of the cameras' NDC frusta (x, y; z in [-1, 1]),
   padded by 1%: march, occupancy grid, field and dense reference all work in NDC.
 - "contract" (unbounded 360 captures): x = (x_world - center) / radius, then mip-NeRF 360's contraction into
@@ -68,19 +71,39 @@ class BoxSpace:
         return BoxMarch()
 
 
+def forward_frame(c2w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The average pose of cameras c2w [N, 4, 4] (OpenGL): (rotation [3, 3], origin [3]) float64, whose
+    columns are its x, y (the mean up, made orthogonal) and z (the mean backward axis) in world coordinates;
+    a world point p sits at (p - origin) @ rotation in that frame (LLFF's recenter_poses)."""
+    c2w = c2w.double()
+    back = torch.nn.functional.normalize(c2w[:, :3, 2].sum(0), dim=0)
+    right = torch.nn.functional.normalize(torch.linalg.cross(c2w[:, :3, 1].sum(0), back), dim=0)
+    return torch.stack([right, torch.linalg.cross(back, right), back], 1), c2w[:, :3, 3].mean(0)
+
+
 class NdcSpace(BoxSpace):
-    """Forward-facing scenes in NDC: fx, fy, width, height, near define the one map of world to NDC."""
+    """Forward-facing scenes in NDC: the cameras' average frame (rotation [3, 3], origin [3]) and fx, fy,
+    width, height, near define the one map of world to NDC."""
 
     name = "ndc"
 
-    def __init__(self, fx: float, fy: float, width: int, height: int, near: float, aabb, world_aabb):
+    def __init__(self, fx: float, fy: float, width: int, height: int, near: float, aabb, world_aabb,
+                 rotation: torch.Tensor | None = None, origin: torch.Tensor | None = None):
         super().__init__(aabb, world_aabb)
         self.fx, self.fy, self.width, self.height, self.near = fx, fy, width, height, near
+        self.rotation = torch.eye(3, dtype=torch.float64) if rotation is None else rotation.double().cpu()
+        self.origin = torch.zeros(3, dtype=torch.float64) if origin is None else origin.double().cpu()
+
+    def to_frame(self, rays_o, rays_d):
+        """World rays [R, 3] -> the same rays in the cameras' average frame (where they look down -z)."""
+        rot = self.rotation.to(rays_o)
+        return (rays_o - self.origin.to(rays_o)) @ rot, rays_d @ rot
 
     def map_rays(self, rays_o, rays_d):
-        """World rays [R, 3] -> NDC rays; a ray not looking down -z (a viewer's or an orbit's camera turned
-        away) has no NDC ray: it gets a zero direction, a miss (background, opacity 0), not the mirrored
-        image ndc_rays would give it of what lies behind it."""
+        """World rays [R, 3] -> NDC rays; a ray not looking down the frame's -z (a viewer's or an orbit's
+        camera turned away) has no NDC ray: it gets a zero direction, a miss (background, opacity 0), not
+        the mirrored image ndc_rays would give it of what lies behind it."""
+        rays_o, rays_d = self.to_frame(rays_o, rays_d)
         o, d = ndc_rays(rays_o, rays_d, self.fx, self.fy, self.width, self.height, self.near)
         ahead = rays_d[:, 2:] < 0
         return torch.where(ahead, o, torch.zeros_like(o)), torch.where(ahead, unit_directions(d), torch.zeros_like(d))
@@ -89,7 +112,8 @@ class NdcSpace(BoxSpace):
         a = out.opacity
         hit = a > 1e-6
         p = mapped_o + (out.depth / torch.where(hit, a, torch.ones_like(a)))[:, None] * mapped_d
-        z = 2.0 * self.near / (torch.clamp(p[:, 2], max=1.0 - 1e-3) - 1.0)  # the world z of that NDC point
+        z = 2.0 * self.near / (torch.clamp(p[:, 2], max=1.0 - 1e-3) - 1.0)  # the frame's z of that NDC point
+        rays_o, rays_d = self.to_frame(rays_o, rays_d)  # a rigid map: distances stay world units
         dist = (z - rays_o[:, 2]) / unit_directions(rays_d)[:, 2]  # world units, whatever |rays_d|
         depth = torch.where(hit, a * dist, torch.zeros_like(a))
         return RenderOutput(out.rgb, out.opacity, depth, out.samples_per_ray, out.aux_rgb)
@@ -144,7 +168,10 @@ def _ndc_space(cams, bounds, world_aabb, device, scene_name: str) -> NdcSpace:
     if bounds is None:
         raise ConfigError(f"'scene.space' = 'ndc' needs the near bounds of a forward-facing capture (an LLFF "
                           f"folder's poses_bounds.npy); {scene_name!r} has none: use 'box' or 'contract'")
-    c2w, intr = cams.c2w.double().cpu(), cams.intrinsics.double().cpu()
+    rotation, origin = forward_frame(cams.c2w.cpu())
+    c2w, intr = cams.c2w.double().cpu().clone(), cams.intrinsics.double().cpu()
+    c2w[:, :3, :3] = rotation.T @ c2w[:, :3, :3]  # the cameras in their average frame
+    c2w[:, :3, 3] = (c2w[:, :3, 3] - origin) @ rotation
     w, h = cams.width, cams.height
     corners = [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)]
     ends = []
@@ -156,10 +183,10 @@ def _ndc_space(cams, bounds, world_aabb, device, scene_name: str) -> NdcSpace:
         d = d_cam @ c2w[i, :3, :3].T
         if not bool((d[:, 2] < -1e-6).all()):
             axis = -c2w[i, :3, 2]
-            raise ConfigError(f"'scene.space' = 'ndc' needs forward-facing cameras (every view looking down -z, as "
-                              f"LLFF's recentred poses): training view {i} looks along ({axis[0]:+.2f}, "
-                              f"{axis[1]:+.2f}, {axis[2]:+.2f}), some of its pixels toward +z; use 'box' or "
-                              "'contract'")
+            raise ConfigError(f"'scene.space' = 'ndc' needs forward-facing cameras (every view looking to the "
+                              f"side the average view looks, -z of its frame): training view {i} looks along "
+                              f"({axis[0]:+.2f}, {axis[1]:+.2f}, {axis[2]:+.2f}) in that frame, some of its pixels "
+                              "toward +z; use 'box' or 'contract'")
         ends.append((c2w[i, :3, 3].expand(4, 3), d))
     fx, fy = (float(intr[:, k].mean()) for k in (0, 1))
     near = NDC_NEAR_FACTOR * float(bounds[:, 0].min())
@@ -171,7 +198,7 @@ def _ndc_space(cams, bounds, world_aabb, device, scene_name: str) -> NdcSpace:
     lo[2], hi[2] = -1.0, 1.0
     pad = NDC_PAD * (hi - lo)
     box = torch.stack([lo - pad, hi + pad]).float().to(device)
-    return NdcSpace(fx, fy, w, h, near, box, world_aabb)
+    return NdcSpace(fx, fy, w, h, near, box, world_aabb, rotation, origin)
 
 
 def _contract_space(cfg, cams, device) -> ContractSpace:

@@ -185,7 +185,8 @@ def test_fern_poses_and_a_short_training(tmp_path):
     register; after a similarity (Umeyama) the camera centres match poses_bounds.npy's to 0.94-1.02 % RMS of
     the diagonal of their bounding box (10.76; asserted 2 %) and the orientations to 2.7-3.1 degrees (asserted
     5; poses_bounds.npy came from the full-size photos); 100 CPU steps of the llff preset cut down as in
-    test_captures' fern run reach 19.8-19.9 dB on the 3 held-out views (asserted 18)."""
+    test_captures' fern run, in NDC on the imported depth_bounds, reach 17.6-17.7 dB on the 3 held-out views
+    (asserted 16; a linear box gets 19.8-19.9 this early; on fern's own poses NDC is ahead by 300 steps)."""
     if shutil.which("colmap") is None:
         pytest.skip("the colmap program is not installed (apt-get install colmap)")
     if not (FERN / "images_16").is_dir() or not (FERN / "poses_bounds.npy").is_file():
@@ -211,7 +212,7 @@ def test_fern_poses_and_a_short_training(tmp_path):
     degrees = float(np.degrees(turn.magnitude()).max())
 
     train_start = time.perf_counter()
-    short = ["scene.downscale=1", "scene.space=box", "train.steps=100", "train.batch_rays=1024", "field.resolution=48",
+    short = ["scene.downscale=1", "train.steps=100", "train.batch_rays=1024", "field.resolution=48",
              "field.initial_resolution=0", "field.upsample_steps=[]", "occupancy.resolution=48",
              "render.step_divisions=96", "render.train_step_divisions=64"]
     rc, _, err = gridnerf("train", "--config", "llff", "--data", out, "--out", tmp_path / "run", "--device", "cpu",
@@ -222,4 +223,7 @@ def test_fern_poses_and_a_short_training(tmp_path):
           f"{rms:.4f} = {100 * rms / extent:.2f} % of the extent {extent:.2f}, orientations within {degrees:.2f} deg; "
           f"100 steps: {psnr:.2f} dB in {time.perf_counter() - train_start:.0f} s")
     assert rms <= 0.02 * extent and degrees < 5.0
-    assert psnr >= 18.0
+    # in NDC (the llff preset) on the imported depth_bounds: 17.7 dB on 2026-12-25 (17.4 from fern's own
+    # poses_bounds.npy with these settings; 13.5 when one stray point set the near plane)
+    assert 'space = "ndc"' in (tmp_path / "run/config.toml").read_text()
+    assert psnr >= 16.0

@@ -125,6 +125,39 @@ def test_ndc_space_of_a_forward_capture(forward_scene):
             assert (p >= space.aabb[0]).all() and (p <= space.aabb[1]).all()
 
 
+def moved_capture(scene, rotation, shift):
+    """The scene's world moved rigidly: p -> p @ rotation.T + shift, its cameras with it."""
+    import dataclasses
+
+    c2w = scene.train.cameras.c2w.double().clone()
+    c2w[:, :3, :3] = rotation @ c2w[:, :3, :3]
+    c2w[:, :3, 3] = c2w[:, :3, 3] @ rotation.T + shift
+    cams = dataclasses.replace(scene.train.cameras, c2w=c2w.float())
+    return dataclasses.replace(scene, train=dataclasses.replace(scene.train, cameras=cams))
+
+
+def test_ndc_maps_a_capture_in_any_world_frame(forward_scene):
+    """The same capture in another world frame (a random rotation and shift, here one whose cameras look
+    along +z and sideways, as COLMAP's do) gets the same NDC box and the same NDC rays: the map goes through
+    the cameras' average frame."""
+    gen = torch.Generator().manual_seed(3)
+    q, _ = torch.linalg.qr(torch.randn(3, 3, generator=gen, dtype=torch.float64))
+    rotation = q * torch.sign(torch.linalg.det(q))
+    shift = torch.tensor([4.0, -2.0, 7.5], dtype=torch.float64)
+    moved = moved_capture(forward_scene, rotation, shift)
+    assert float(moved.train.cameras.c2w[:, 2, 2].mean()) < 0.9  # no longer looking down -z as LLFF's do
+    space, moved_space = space_of("ndc", forward_scene), space_of("ndc", moved)
+    torch.testing.assert_close(moved_space.aabb, space.aabb, rtol=0, atol=1e-4)
+    cams = forward_scene.train.cameras
+    o, d = camera_rays(cams.c2w[2].double(), cams.intrinsics[2].double(), cams.width, cams.height)
+    o = o + 0.05 * torch.randn(o.shape, generator=gen, dtype=torch.float64)
+    ref_o, ref_d = space.map_rays(o, d)
+    got_o, got_d = moved_space.map_rays(o @ rotation.T + shift, d @ rotation.T)
+    torch.testing.assert_close(got_o, ref_o, rtol=0, atol=1e-4)
+    torch.testing.assert_close(got_d, ref_d, rtol=0, atol=1e-4)
+    assert float(ref_d.abs().sum(-1).min()) > 0  # every ray looks ahead: none is the zero-direction miss
+
+
 # ------------------------------------------------------------------------------------------- metric depth
 
 class NdcWall:

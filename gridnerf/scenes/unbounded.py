@@ -9,7 +9,7 @@ import torch
 
 from ..contraction import Contraction, uncontract
 from ..data.blender import background_colour
-from ..data.llff import LlffScene
+from ..data.types import LlffScene
 from ..data.types import Cameras, SceneData, Split
 from ..rays import camera_rays
 from ..reference import render_rays_dense
