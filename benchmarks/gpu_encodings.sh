@@ -13,7 +13,7 @@
 #   hashgrid  the hash grid's forward and backward, with and without a padded sample buffer (hashgrid_bench.py)
 #   mlp       the fused tile MLP against cuBLAS (benchmarks/mlp_bench.py); on 2026-12-25 (H200) it printed
 #             nothing in 200 s (its tile kernels' first compile?): give it PART_S=400 alone
-#   fern      benchmarks/sweep.py on fern images_8 (carry .gpu/fern), box against NDC and FERN_VARIANTS
+#   fern      benchmarks/sweep.py on fern images_8 (carry .gpu/fern): configs/llff_gpu.toml and FERN_VARIANTS on it
 #   peer      torch-ngp beside it (needs .gpu/peer carried: ../shared/tools/peer/README.md)
 # BUDGETS (default 10,20,60), REPEATS (default 3), EVAL_VIEWS (default 0 = all 200), RENDER_VIEWS (default 0 = all).
 # Each part has its own time limit (PART_S, default 280 s) so a cut call still returns what ran.
@@ -80,17 +80,13 @@ PY
       ;;
     fern)
       # fern images_8 (carry .gpu/fern: benchmarks/gpu_pack.sh packs it), the 3 held-out views, FERN_BUDGETS
-      # (default 120); each of FERN_VARIANTS (NAME:K=V;K=V ...) on top of FERN_BASE (the llff preset on a GPU)
+      # (default 120); each of FERN_VARIANTS (NAME:K=V;K=V ...) on top of configs/llff_gpu.toml
       mkdir -p /tmp/fern && cp -r .gpu/fern/. /tmp/fern/
-      base="field.resolution=256;field.initial_resolution=64;field.upsample_steps=[1000,2000,3000];train.steps=12000"
-      base="$base;train.batch_rays=16384;train.cuda_graph=true;render.step_divisions=512;render.train_step_divisions=256"
-      base="$base;occupancy.resolution=128;occupancy.max_samples=2097152;render.chunk=262144"
-      base=${FERN_BASE:-$base}
       variants=()
       set -f
-      for v in ${FERN_VARIANTS:-ndc256: box256:scene.space=box}; do variants+=(--variant "${v%%:*}:$base;${v#*:}"); done
+      for v in ${FERN_VARIANTS:-llff_gpu: notv:train.tv_weight=0 box:scene.space=box}; do variants+=(--variant "$v"); done
       set +f
-      timeout "$PART_S" python3 -P benchmarks/sweep.py --data /tmp/fern --config llff --budgets "${FERN_BUDGETS:-120}" \
+      timeout "$PART_S" python3 -P benchmarks/sweep.py --data /tmp/fern --config llff_gpu --budgets "${FERN_BUDGETS:-120}" \
         --eval-views 0 "${variants[@]}" --out "$OUT/fern.json" 2>&1 | tee "$OUT/fern.log" | grep "^\[" | cut -c1-300
       ;;
     peer)

@@ -401,6 +401,9 @@ def test_presets_name_their_spaces():
     validate(unbounded)
     assert (unbounded.scene.space, unbounded.scene.source) == ("contract", "unbounded")
     assert resolve_config("llff", extra={"scene": {"source": "fern"}}).scene.space == "ndc"
+    gpu = resolve_config("llff_gpu", extra={"scene": {"source": "fern"}})
+    validate(gpu)
+    assert (gpu.scene.space, gpu.scene.downscale, gpu.train.tv_weight, gpu.train.steps) == ("ndc", 8, 1e-3, 9000)
 
 
 SMALL_UNBOUNDED = ["--config", "unbounded", "--no-progress", "--steps", "40", *sets(
