@@ -40,7 +40,7 @@ def main(argv=None) -> int:
             settings = {k: RENDER_KEYS[k](v) for k, v in pairs}
         except ValueError:
             ap.error(f"--variant {spec!r}: a value is not a number")
-        from gridnerf.configfile import RULES
+        from gridnerf.config_rules import RULES
 
         for k, v in settings.items():
             check, expected = RULES[f"render.{k}"]

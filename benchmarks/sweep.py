@@ -48,7 +48,8 @@ def profile_steps(cfg, scene, warmup: int, steps: int) -> dict:
 
 def main(argv=None) -> int:
     from gridnerf.bench import device_name, time_to_psnr
-    from gridnerf.configfile import resolve_config, validate
+    from gridnerf.config_rules import validate
+    from gridnerf.configfile import resolve_config
     from gridnerf.train import resolve_device, scene_from_config
 
     if argv is None:

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass
+from typing import Any
 
 from .occupancy_rule import DEFAULT_THRESHOLD
 
@@ -159,3 +161,15 @@ class Config:
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     visibility: VisibilityConfig = dataclasses.field(default_factory=VisibilityConfig)
     method: MethodConfig = dataclasses.field(default_factory=MethodConfig)
+
+
+def config_sections() -> dict[str, type]:
+    """{section name: its dataclass} of Config, in declaration order."""
+    hints = typing.get_type_hints(Config)
+    return {f.name: hints[f.name] for f in dataclasses.fields(Config)}
+
+
+def field_types(cls: type) -> dict[str, Any]:
+    """{field name: its resolved type} of a section dataclass."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}

@@ -9,7 +9,8 @@ import pytest
 from gridnerf.config import Config
 from gridnerf.configfile import (apply_overrides, available_presets, config_diff, config_from_dict, dumps,
                                  find_preset, load_preset_dict, loads, read_config, resolve_config,
-                                 save_config, valid_keys, validate)
+                                 save_config, valid_keys)
+from gridnerf.config_rules import validate
 from gridnerf.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]

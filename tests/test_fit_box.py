@@ -5,7 +5,7 @@ import torch
 
 from gridnerf.checkpoint import load_checkpoint, restore_trainer, save_checkpoint
 from gridnerf.config import Config
-from gridnerf.configfile import validate
+from gridnerf.config_rules import validate
 from gridnerf.scenes.procedural import make_procedural_scene
 from gridnerf.rays import camera_rays
 from gridnerf.errors import ConfigError

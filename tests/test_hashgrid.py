@@ -346,7 +346,7 @@ def _trainer(cfg, scene):
 
 
 def test_multires_field_trains():
-    from gridnerf.configfile import validate
+    from gridnerf.config_rules import validate
     from gridnerf.field_multires import MultiresField
     from gridnerf.scenes.procedural import make_procedural_scene
 
@@ -362,7 +362,8 @@ def test_multires_field_trains():
 
 
 def test_multires_config_keys():
-    from gridnerf.configfile import loads, validate
+    from gridnerf.config_rules import validate
+    from gridnerf.configfile import loads
     from gridnerf.errors import ConfigError
 
     cfg = loads('[field]\nencoding = "multires"\nlevels = 8\nfeatures_per_level = 4\nlog2_table_size = 14\n'

@@ -15,7 +15,7 @@ import torch
 from gridnerf import export as ex
 from gridnerf import ops
 from gridnerf.config import Config
-from gridnerf.configfile import validate
+from gridnerf.config_rules import validate
 from gridnerf.density_grid import occupancy_from_density
 from gridnerf.errors import ConfigError
 from gridnerf.occupancy import OccupancyGrid

@@ -14,7 +14,8 @@ import torch
 from helpers import assert_error, gridnerf, tiny_config
 from gridnerf.checkpoint import load_checkpoint
 from gridnerf.config import Config
-from gridnerf.configfile import resolve_config, validate
+from gridnerf.config_rules import validate
+from gridnerf.configfile import resolve_config
 from gridnerf.contraction import Contraction
 from gridnerf.metrics import psnr
 from gridnerf.rays import camera_rays, ndc_rays

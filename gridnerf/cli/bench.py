@@ -37,7 +37,8 @@ def register(subparsers) -> None:
 
 def cmd_bench(args) -> int:
     from ..bench import run_bench
-    from ..configfile import resolve_config, validate
+    from ..config_rules import validate
+    from ..configfile import resolve_config
     from ..errors import ConfigError
     from ..scenes.source import source_config
     from .runs import check_finite, load_run
