@@ -108,7 +108,7 @@ def small_mesh_warning(mesh: "Mesh", grid: DensityGrid, level: float) -> str | N
 
 @dataclass
 class Mesh:
-    vertices: np.ndarray    # [V, 3] float32 world
+    vertices: np.ndarray    # [V, 3] float32 (the field's coordinates, world ones after map_mesh)
     faces: np.ndarray       # [F, 3] int32
     normals: np.ndarray     # [V, 3] float32 (outward: towards lower density)
     colors: np.ndarray | None = None  # [V, 3] uint8
@@ -127,7 +127,30 @@ def marching_cubes(grid: DensityGrid, level: float) -> Mesh:
                             f"pass --level within it")
     verts, faces, normals, _ = measure.marching_cubes(d, level=level, spacing=tuple(grid.spacing))
     verts = verts + grid.origin[None]
+    # skimage's normals are the density gradient per lattice index, whatever `spacing` says: per unit length
+    # each axis divides by its spacing (a non-cubic lattice, such as an NDC box's, tilts them otherwise)
+    normals = normals / np.asarray(grid.spacing, np.float64)[None]
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
     return Mesh(verts.astype(np.float32), faces.astype(np.int32), normals.astype(np.float32))
+
+
+def map_mesh(mesh: Mesh, to_world) -> Mesh:
+    """The mesh moved through a smooth map of points (to_world: [N, 3] float64 tensor -> [N, 3], e.g. a
+    Space's field_to_world): vertices mapped, normals by the inverse transpose of the map's Jacobian (still
+    towards lower density), faces rewound where the map turns orientation over (NDC does), colours kept."""
+    if len(mesh.vertices) == 0:
+        return mesh
+    x = torch.from_numpy(mesh.vertices).double().requires_grad_(True)
+    with torch.enable_grad():
+        y = to_world(x)
+        jac = torch.stack([torch.autograd.grad(y[:, i].sum(), x, retain_graph=i < 2)[0] for i in range(3)], 1)
+    n = torch.from_numpy(mesh.normals).double()
+    n_world = torch.linalg.solve(jac.transpose(1, 2), n[:, :, None])[:, :, 0]
+    n_world = n_world / n_world.norm(dim=-1, keepdim=True).clamp(min=1e-300)
+    faces = mesh.faces
+    if float((torch.linalg.det(jac) < 0).double().mean()) > 0.5:
+        faces = faces[:, [0, 2, 1]].copy()
+    return Mesh(y.detach().numpy().astype(np.float32), faces, n_world.numpy().astype(np.float32), mesh.colors)
 
 
 @torch.no_grad()

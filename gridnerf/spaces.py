@@ -26,7 +26,7 @@ import math
 
 import torch
 
-from .contraction import CONTRACTED_BOX, Contraction
+from .contraction import CONTRACTED_BOX, Contraction, contract, uncontract
 from .errors import ConfigError
 from .field import default_step
 from .marching import BoxMarch, ContractMarch
@@ -36,6 +36,7 @@ from .types import RenderOutput
 SPACES = ("box", "ndc", "contract")
 NDC_NEAR_FACTOR = 0.75  # NeRF's near plane for LLFF: 1 = 0.75 x the smallest near bound after the rescale
 NDC_PAD = 0.01  # the NDC box's margin, a fraction of its extent
+NDC_FAR_GAP = 1e-3  # NDC z = 1 is infinity: back to the world, z stops this short of it (2000 x near away)
 
 
 class BoxSpace:
@@ -52,6 +53,14 @@ class BoxSpace:
     def map_rays(self, rays_o: torch.Tensor, rays_d: torch.Tensor):
         """World rays [R, 3] -> the field space's rays [R, 3] (unit directions)."""
         return rays_o, rays_d
+
+    def world_to_field(self, points: torch.Tensor) -> torch.Tensor:
+        """World points [N, 3] -> the field's coordinates [N, 3]."""
+        return points
+
+    def field_to_world(self, points: torch.Tensor) -> torch.Tensor:
+        """The field's coordinates [N, 3] -> world points [N, 3] (the inverse of world_to_field)."""
+        return points
 
     def metric_depth(self, out: RenderOutput, rays_o, rays_d, mapped_o, mapped_d) -> RenderOutput:
         """A render of the mapped rays with its depth in world units along the world rays."""
@@ -94,6 +103,21 @@ class NdcSpace(BoxSpace):
         self.rotation = torch.eye(3, dtype=torch.float64) if rotation is None else rotation.double().cpu()
         self.origin = torch.zeros(3, dtype=torch.float64) if origin is None else origin.double().cpu()
 
+    def world_to_field(self, points):
+        """World points [N, 3] in front of the near plane's camera side (frame z < 0) -> NDC [N, 3]."""
+        p = (points - self.origin.to(points)) @ self.rotation.to(points)
+        x, y, z = p.unbind(-1)
+        return torch.stack([-2.0 * self.fx / self.width * x / z, -2.0 * self.fy / self.height * y / z,
+                            1.0 + 2.0 * self.near / z], -1)
+
+    def field_to_world(self, points):
+        """NDC [N, 3] -> world points [N, 3]; NDC z is held below 1 - NDC_FAR_GAP (z = 1 is infinity)."""
+        x, y, z = points.unbind(-1)
+        depth = 2.0 * self.near / (torch.clamp(z, max=1.0 - NDC_FAR_GAP) - 1.0)  # the frame's z, < 0
+        p = torch.stack([-x * depth * self.width / (2.0 * self.fx), -y * depth * self.height / (2.0 * self.fy),
+                         depth], -1)
+        return p @ self.rotation.to(points).T + self.origin.to(points)
+
     def to_frame(self, rays_o, rays_d):
         """World rays [R, 3] -> the same rays in the cameras' average frame (where they look down -z)."""
         rot = self.rotation.to(rays_o)
@@ -112,7 +136,7 @@ class NdcSpace(BoxSpace):
         a = out.opacity
         hit = a > 1e-6
         p = mapped_o + (out.depth / torch.where(hit, a, torch.ones_like(a)))[:, None] * mapped_d
-        z = 2.0 * self.near / (torch.clamp(p[:, 2], max=1.0 - 1e-3) - 1.0)  # the frame's z of that NDC point
+        z = 2.0 * self.near / (torch.clamp(p[:, 2], max=1.0 - NDC_FAR_GAP) - 1.0)  # the frame's z of that NDC point
         rays_o, rays_d = self.to_frame(rays_o, rays_d)  # a rigid map: distances stay world units
         dist = (z - rays_o[:, 2]) / unit_directions(rays_d)[:, 2]  # world units, whatever |rays_d|
         depth = torch.where(hit, a * dist, torch.zeros_like(a))
@@ -131,6 +155,12 @@ class ContractSpace(BoxSpace):
 
     def map_rays(self, rays_o, rays_d):
         return (rays_o - self.center.to(rays_o)) / self.radius, rays_d
+
+    def world_to_field(self, points):
+        return contract((points - self.center.to(points)) / self.radius)
+
+    def field_to_world(self, points):
+        return uncontract(points) * self.radius + self.center.to(points)
 
     def metric_depth(self, out, rays_o, rays_d, mapped_o, mapped_d):
         return RenderOutput(out.rgb, out.opacity, out.depth * self.radius, out.samples_per_ray, out.aux_rgb)

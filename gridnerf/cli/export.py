@@ -56,6 +56,8 @@ def cmd_export(args) -> int:
         if small:
             print(f"{PROG}: warning: {small}", file=sys.stderr)
         ex.color_vertices(field, mesh, trainer.device)
+        if trainer.space.name != "box":  # marched in the field's coordinates: the file holds world ones
+            mesh = ex.map_mesh(mesh, trainer.space.field_to_world)
         mesh_path.parent.mkdir(parents=True, exist_ok=True)
         ex.write_mesh(mesh, mesh_path)
         msg.append(f"mesh {mesh_path} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces, level {level:.3g})")
@@ -63,6 +65,7 @@ def cmd_export(args) -> int:
         occ = ex.occupancy_from_density(grid.density, trainer.eval_step_size, trainer.cfg.occupancy.threshold)
         grid_path.parent.mkdir(parents=True, exist_ok=True)
         ex.write_vti(grid_path, grid, {"density": grid.density, "occupancy": occ})
-        msg.append(f"grid {grid_path} ({'x'.join(map(str, grid.density.shape))})")
+        where = "" if trainer.space.name == "box" else f", the field's {trainer.space.name} coordinates"
+        msg.append(f"grid {grid_path} ({'x'.join(map(str, grid.density.shape))}{where})")
     print("exported " + "; ".join(msg))
     return 0
