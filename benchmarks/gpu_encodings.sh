@@ -14,6 +14,10 @@
 #   mlp       the fused tile MLP against cuBLAS (benchmarks/mlp_bench.py); on 2026-12-25 (H200) it printed
 #             nothing in 200 s (its tile kernels' first compile?): give it PART_S=400 alone
 #   fern      benchmarks/sweep.py on fern images_8 (carry .gpu/fern): configs/llff_gpu.toml and FERN_VARIANTS on it
+#   fernrender  a fern run of configs/llff_gpu.toml (FERN_BUDGETS, default 120 s), then its views rendered
+#             accelerated against the dense reference (gridnerf bench --run ... --compare-dense; carry .gpu/fern)
+#   methods   gridnerf bench --methods (issue 22) on lego_400: METHODS (default nerf,grid-dense,grid,grid-multires),
+#             METHOD_BUDGETS (default 10,30,60), METHOD_VIEWS test views (default 25), one run each
 #   peer      torch-ngp beside it (needs .gpu/peer carried: ../shared/tools/peer/README.md)
 # BUDGETS (default 10,20,60), REPEATS (default 3), EVAL_VIEWS (default 0 = all 200), RENDER_VIEWS (default 0 = all).
 # Each part has its own time limit (PART_S, default 280 s) so a cut call still returns what ran.
@@ -88,6 +92,25 @@ PY
       set +f
       timeout "$PART_S" python3 -P benchmarks/sweep.py --data /tmp/fern --config llff_gpu --budgets "${FERN_BUDGETS:-120}" \
         --eval-views 0 "${variants[@]}" --out "$OUT/fern.json" 2>&1 | tee "$OUT/fern.log" | grep "^\[" | cut -c1-300
+      ;;
+    fernrender)
+      mkdir -p /tmp/fern && cp -r .gpu/fern/. /tmp/fern/
+      rm -rf /tmp/fern_run
+      timeout "$PART_S" python3 -P -m gridnerf train --config llff_gpu --data /tmp/fern --device cuda --no-progress \
+        --max-seconds "${FERN_BUDGETS:-120}" --out /tmp/fern_run 2>&1 | tail -2
+      timeout "$PART_S" python3 -P -m gridnerf bench --run /tmp/fern_run --device cuda --compare-dense \
+        --render-views 3 --dense-views 3 --repeats 3 --out "$OUT/fernrender" 2>&1 | tee "$OUT/fernrender.log" | tail -4
+      ;;
+    methods)
+      # the no-skip run as [B1] in BENCHMARKS.md, grid-multires as configs/lego_multires.toml
+      timeout "$PART_S" python3 -P -m gridnerf bench --data /tmp/lego_400 --config lego --device cuda \
+        --methods "${METHODS:-nerf,grid-dense,grid,grid-multires}" --budgets "${METHOD_BUDGETS:-10,30,60}" \
+        --eval-views "${METHOD_VIEWS:-25}" --render-views 5 --repeats 1 --no-skip-set train.batch_rays=8192 \
+        --no-skip-set render.train_step_divisions=384 --no-skip-set render.chunk=16384 --no-skip-set train.steps=8000 \
+        --no-skip-set "field.upsample_steps=[1200,2400,3600]" --method-set grid-multires:occupancy.max_samples=524288 \
+        --method-set grid-multires:train.steps=12000 --method-set grid-multires:train.batch_rays=8192 \
+        --method-set grid-multires:train.lr_grid=0.01 --method-set grid-multires:train.lr_mlp=0.01 \
+        --out "$OUT/methods" 2>&1 | tee "$OUT/methods.log" | grep -v Warning | tail -6
       ;;
     peer)
       PEER_EVAL_AT_SECONDS=${BUDGETS} PEER_MAX_TRAIN_SECONDS=$(( ${BUDGETS##*,} + 10 )) \
