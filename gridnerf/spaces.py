@@ -100,8 +100,11 @@ class NdcSpace(BoxSpace):
                  rotation: torch.Tensor | None = None, origin: torch.Tensor | None = None):
         super().__init__(aabb, world_aabb)
         self.fx, self.fy, self.width, self.height, self.near = fx, fy, width, height, near
-        self.rotation = torch.eye(3, dtype=torch.float64) if rotation is None else rotation.double().cpu()
-        self.origin = torch.zeros(3, dtype=torch.float64) if origin is None else origin.double().cpu()
+        # on the box's device: map_rays runs inside a training step, which a CUDA graph may capture (no
+        # host-to-device copy allowed there); .to(rays) then only casts
+        dev = aabb.device
+        self.rotation = (torch.eye(3) if rotation is None else rotation).to(dev, torch.float64)
+        self.origin = (torch.zeros(3) if origin is None else origin).to(dev, torch.float64)
 
     def world_to_field(self, points):
         """World points [N, 3] in front of the near plane's camera side (frame z < 0) -> NDC [N, 3]."""

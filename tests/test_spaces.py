@@ -395,6 +395,30 @@ def test_ndc_training_on_the_forward_scene(forward_scene):
     assert test > box + 2.5, (test, box)
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs and host syncs are CUDA only")
+@pytest.mark.parametrize("space", ["ndc", "contract"])
+def test_space_training_steps_replay_as_a_graph_without_syncs(space, forward_scene, unbounded_scene):
+    """map_rays runs inside the step: its tensors (NDC's frame, contract's centre) live on the device, so the
+    step captures as a CUDA graph and replays with no host sync (a host-to-device copy would break both)."""
+    cfg = tiny_config(steps=200, batch_rays=1024, occupancy__enabled=True, scene__space=space,
+                      render__step_divisions=128, train__device="cuda", train__cuda_graph=True)
+    cfg.field.resolution, cfg.field.initial_resolution, cfg.field.upsample_steps = 48, 0, []
+    cfg.occupancy.resolution, cfg.occupancy.warmup_steps, cfg.occupancy.max_samples = 32, 16, 65536
+    tr = Trainer(cfg, scene=forward_scene if space == "ndc" else unbounded_scene)
+    assert tr.space.aabb.device.type == "cuda"
+    tr.train(steps=60)
+    sg = tr.step_graph
+    assert sg.failure is None and sg.graph is not None, sg.summary()
+    replays = sg.replays
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        for _ in range(10):
+            tr.step()
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert sg.replays == replays + 10, sg.summary()
+
+
 # ------------------------------------------------------------------------------------------- presets and runs
 
 def test_presets_name_their_spaces():
