@@ -40,7 +40,7 @@ for part in $PARTS; do
     tests)
       timeout "$PART_S" python3 -P -m pytest -q -k cuda -p no:cacheprovider tests/test_kernels.py tests/test_render.py \
         tests/test_march.py tests/test_occupancy.py tests/test_visibility.py tests/test_encoding.py \
-        tests/test_hashgrid.py tests/test_distortion.py tests/test_occupancy_rule.py tests/test_step_graph.py \
+        tests/test_hashgrid.py tests/test_hashgrid_half.py tests/test_distortion.py tests/test_occupancy_rule.py tests/test_step_graph.py \
         tests/test_grid_adam.py tests/test_fit_box.py tests/test_mlp.py 2>&1 | tee "$OUT/tests_cuda.log" | tail -6
       ;;
     tune)

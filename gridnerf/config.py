@@ -54,6 +54,7 @@ class FieldConfig:
     base_resolution: int = 16        # multires: N_min, the coarsest level's cells per axis
     max_resolution: int = 2048       # multires: N_max, the finest level's
     multires_init_scale: float = 1e-4  # multires: table entries start uniform in +-this (Instant-NGP's 1e-4)
+    table_dtype: str = "float32"     # multires: float32 | float16 (reads a float16 copy; weights stay float32)
     # fused_mlp: "off" = the decoder MLPs are PyTorch (render.mlp_dtype's autocast applies); "float32" or
     # "float16" = on CUDA they run as one fused Warp kernel each (ops.fused_mlp; training and rendering), with
     # that compute precision (float16: float32 sums, float32 outputs). The CPU, and float64 fields, keep

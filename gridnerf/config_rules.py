@@ -116,6 +116,7 @@ RULES: dict[str, tuple] = {
     "method.color_width": (_ge1, ">= 1"),
     "method.coarse_samples": (_ge1, ">= 1"),
     "method.fine_samples": (_ge1, ">= 1"),
+    "field.table_dtype": (lambda v: v in ("float32", "float16"), "'float32' or 'float16'"),
     "method.train_dtype": (lambda v: v in ("bfloat16", "float32"), "'bfloat16' or 'float32'"),
 }
 
@@ -137,6 +138,9 @@ def validate(cfg: Config, where: str = "") -> None:
     if fc.fit_box and not (cfg.occupancy.enabled and cfg.occupancy.tighten_box):
         raise ConfigError(f"{prefix}'field.fit_box' needs 'occupancy.enabled' and 'occupancy.tighten_box' "
                           "(the grid moves onto the tightened occupancy box)")
+    if fc.table_dtype != "float32" and fc.encoding != "multires":
+        raise ConfigError(f"{prefix}'field.table_dtype' = {fc.table_dtype!r} needs 'field.encoding' = 'multires' "
+                          "(the dense grid's storage is float32)")
     if fc.encoding == "multires":
         if fc.max_resolution < fc.base_resolution:
             raise ConfigError(f"{prefix}'field.max_resolution' ({fc.max_resolution}) must not be below "

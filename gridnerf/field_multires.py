@@ -19,13 +19,14 @@ class MultiresField(VoxelField):
     The encoding spans the box the field was built with; fit_box keeps it there (a hash table has no
     resolution to concentrate) and only zeroes the density outside the new box. `resolution` is no storage
     here but the vertex lattice [3] the field is sampled on (exports, density snapshots, voxel_size);
-    upsample moves that lattice only.
+    upsample moves that lattice only. table_dtype "float16": the encoding reads a float16 copy of the
+    float32 table (ops.hashgrid_encode's read_dtype); the optimiser, checkpoints and gradients stay float32.
     """
 
     def __init__(self, aabb: torch.Tensor, resolution=128, levels: int = 16, features_per_level: int = 2,
                  log2_table_size: int = 19, base_resolution: int = 16, max_resolution: int = 2048,
                  hidden: int = 64, geo_feat_dim: int = 15, sh_degree: int = 3, density_shift: float = -4.0,
-                 init_scale: float = 1e-4):
+                 init_scale: float = 1e-4, table_dtype: str = "float32"):
         nn.Module.__init__(self)  # not VoxelField.__init__: that builds a dense grid
         self.register_buffer("aabb", aabb.detach().clone().float())
         self.register_buffer("_fitted", torch.zeros(1, dtype=torch.bool))
@@ -34,6 +35,7 @@ class MultiresField(VoxelField):
         self.sh_degree = sh_degree
         self.density_shift = density_shift
         self.table_size = 1 << log2_table_size
+        self.table_read_dtype = None if table_dtype == "float32" else getattr(torch, table_dtype)
         self.layout = ops.hashgrid_layout(levels, base_resolution, max_resolution, self.table_size)
         # the encoding's box [2, 3] (kept by fit_box) and the kernels' level table [L, 3], on the device
         self.register_buffer("encoding_box", aabb.detach().clone().float())
@@ -63,7 +65,8 @@ class MultiresField(VoxelField):
         """World points [N, 3] -> encoding [N, levels F] in the table's dtype."""
         box = self.encoding_box.to(self.grid.dtype)
         unit = (x.to(self.grid.dtype) - box[0]) / (box[1] - box[0])
-        return ops.hashgrid_encode(self.grid, unit.contiguous(), self._levels, self.table_size)
+        read = self.table_read_dtype if self.grid.dtype == torch.float32 else None  # a float64 twin field reads itself
+        return ops.hashgrid_encode(self.grid, unit.contiguous(), self._levels, self.table_size, read)
 
     @torch.no_grad()
     def upsample(self, resolution) -> None:
@@ -89,7 +92,7 @@ def field_from_config(fc: FieldConfig, aabb: torch.Tensor, resolution=None) -> V
     if fc.encoding == "multires":
         field = MultiresField(aabb, resolution, fc.levels, fc.features_per_level, fc.log2_table_size,
                               fc.base_resolution, fc.max_resolution, fc.hidden, fc.geo_feat_dim, fc.sh_degree,
-                              fc.density_shift, fc.multires_init_scale)
+                              fc.density_shift, fc.multires_init_scale, fc.table_dtype)
     else:
         field = VoxelField(aabb, resolution, fc.feat_dim, fc.hidden, fc.geo_feat_dim, fc.sh_degree,
                            fc.density_shift, fc.init_scale)

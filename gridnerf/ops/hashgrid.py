@@ -14,11 +14,12 @@ _DTYPES = {(torch.float32, torch.float32), (torch.float64, torch.float64), (torc
 
 class _HashgridEncode(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, table, points, levels, table_size):
+    def forward(ctx, table, points, levels, table_size, read_dtype):
         n, n_levels = points.shape[0], levels.shape[0]
         out = alloc_output((n, n_levels * table.shape[1]), points)
         if n > 0 and n_levels > 0:
-            launch(hashgrid_kernels.hashgrid_forward, (n_levels, n), [table, points, levels, table_size], [out],
+            values = table if read_dtype is None else table.detach().to(read_dtype).contiguous()
+            launch(hashgrid_kernels.hashgrid_forward, (n_levels, n), [values, points, levels, table_size], [out],
                    points.device)
         ctx.save_for_backward(points, levels)
         ctx.table_size = table_size
@@ -29,7 +30,7 @@ class _HashgridEncode(torch.autograd.Function):
     def backward(ctx, grad_out):
         points, levels = ctx.saved_tensors
         grad = hashgrid_table_grad(grad_out.contiguous(), points, levels, ctx.table_size, ctx.table_shape)
-        return grad.to(ctx.table_dtype), None, None, None
+        return grad.to(ctx.table_dtype), None, None, None, None
 
 
 def hashgrid_table_grad(grad_out: torch.Tensor, points: torch.Tensor, levels: torch.Tensor, table_size: int,
@@ -54,17 +55,27 @@ def _check(table: torch.Tensor, points: torch.Tensor, levels: torch.Tensor) -> N
         raise ValueError(f"hashgrid_encode: levels must be [L, 3] int32, not {tuple(levels.shape)} {levels.dtype}")
 
 
-def hashgrid_encode(table: torch.Tensor, points: torch.Tensor, levels: torch.Tensor, table_size: int) -> torch.Tensor:
+def hashgrid_encode(table: torch.Tensor, points: torch.Tensor, levels: torch.Tensor, table_size: int,
+                    read_dtype: torch.dtype | None = None) -> torch.Tensor:
     """Multiresolution grid encoding. table [S, F] (float32, float64, or float16 with float32 points),
     points [N, 3] in [0, 1]^3 (clamped), levels [L, 3] int32 (twins.level_tensor of hashgrid_layout), T the
     hashed levels' row count -> features [N, L F] (level-major) in the points' dtype.
 
+    read_dtype torch.float16 (with a float32 table and points): the forward reads a float16 copy of the table
+    (half the bytes, and a 2^19-row table of 16 levels fits an H100's 50 MB L2), while the gradient is the
+    float32 table's, summed in float32: Instant-NGP's half-precision storage with full-precision weights.
     Differentiable in the table only (points carry no gradient).
     """
     _check(table, points, levels)
+    if read_dtype is not None and not (read_dtype == torch.float16 and table.dtype == points.dtype == torch.float32):
+        raise TypeError(f"hashgrid_encode: read_dtype {read_dtype} needs float16 with a float32 table and points, "
+                        f"not {table.dtype} / {points.dtype}")
     if twins_enabled():
+        if read_dtype is not None:  # the rounded values forward, the float32 table's gradient backward
+            table = table + (table.detach().to(read_dtype).to(table.dtype) - table.detach())
         return hashgrid_encode_torch(table, points, levels, table_size)
-    return _HashgridEncode.apply(table.contiguous(), points.contiguous(), levels.contiguous(), int(table_size))
+    return _HashgridEncode.apply(table.contiguous(), points.contiguous(), levels.contiguous(), int(table_size),
+                                 read_dtype)
 
 
 def hashgrid_index(vertices: torch.Tensor, levels: torch.Tensor, level: int, table_size: int) -> torch.Tensor:
