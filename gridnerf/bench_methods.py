@@ -92,7 +92,8 @@ def method_configs(spec, sets: list[str], extra: dict, names: list[str], method_
 
 
 def source_commit() -> str:
-    """The checkout's short commit, '+dirty' when tracked files differ from it; 'unknown' outside git."""
+    """The checkout's short commit, '+dirty' when tracked files differ from it; outside git (an installed
+    copy, a source snapshot on a GPU machine) $GRIDNERF_COMMIT when set, else 'unknown'."""
     root = Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -100,7 +101,7 @@ def source_commit() -> str:
         dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
                                capture_output=True, text=True, timeout=30, check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
+        return os.environ.get("GRIDNERF_COMMIT", "").strip() or "unknown"
     return head + ("+dirty" if dirty else "")
 
 

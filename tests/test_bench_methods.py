@@ -139,3 +139,20 @@ def test_bench_methods_trains_every_method_into_one_bench_and_report(tmp_path):
     html = (out / "report.html").read_text()
     assert len(decoded_images(html)) == 2 + 2 * (1 + 2 * 4)
     assert "grid-multires" in stdout and "report.html" in stdout
+
+
+def test_source_commit_outside_git_reads_the_environment(monkeypatch):
+    """A source snapshot on the GPU machine has no .git: bench.json's commit comes from $GRIDNERF_COMMIT
+    (gpu_encodings.sh sets it from the snapshot's commit.txt), else 'unknown'."""
+    import subprocess
+
+    from gridnerf import bench_methods
+
+    def no_git(*args, **kwargs):
+        raise subprocess.CalledProcessError(128, args[0])
+
+    monkeypatch.setattr(bench_methods.subprocess, "run", no_git)
+    monkeypatch.delenv("GRIDNERF_COMMIT", raising=False)
+    assert bench_methods.source_commit() == "unknown"
+    monkeypatch.setenv("GRIDNERF_COMMIT", "4c6b23a\n")
+    assert bench_methods.source_commit() == "4c6b23a"
