@@ -19,7 +19,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("gridnerf.errors", "gridnerf.types", "gridnerf.occupancy_rule", "gridnerf.files", "gridnerf.kernels"),
     ("gridnerf.config", "gridnerf.rays", "gridnerf.sampling", "gridnerf.metrics", "gridnerf.progress",
      "gridnerf.distortion", "gridnerf.resources", "gridnerf.images", "gridnerf.contraction"),
-    ("gridnerf.configfile", "gridnerf.footprint"),
+    ("gridnerf.config_rules", "gridnerf.configfile", "gridnerf.footprint"),
     ("gridnerf.twins",),
     ("gridnerf.ops",),
     ("gridnerf.data",),
