@@ -4,7 +4,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-from contextlib import redirect_stderr, redirect_stdout
+from contextlib import contextmanager, redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +91,19 @@ def decode_mp4(path: Path):
     gen = imageio_ffmpeg.read_frames(str(path))
     meta = gen.__next__()
     return meta, [np.frombuffer(f, np.uint8).reshape(meta["size"][1], meta["size"][0], 3) for f in gen]
+
+
+@contextmanager
+def cuda_syncs_raise(enabled: bool = True):
+    """Inside: a CUDA host synchronisation raises (torch's sync debug mode "error"); a no-op when not
+    enabled (a CPU device). The mode is set back to "default" however the block ends."""
+    if enabled:
+        torch.cuda.set_sync_debug_mode("error")
+    try:
+        yield
+    finally:
+        if enabled:
+            torch.cuda.set_sync_debug_mode("default")
 
 
 class HostSyncGuard(TorchFunctionMode):

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from gridnerf.config import Config
-from helpers import tiny_config
+from helpers import cuda_syncs_raise, tiny_config
 from gridnerf.data import load_dataset, load_nerfstudio
 from gridnerf.data.colmap import ColmapCamera, ColmapImage, ColmapPoints, write_cameras, write_points3d
 from gridnerf.data.llff import LlffScene
@@ -294,11 +294,8 @@ def test_distorted_batches_do_not_sync():
     rays = CameraRays(cams, "cuda")
     gen = torch.Generator(device="cuda").manual_seed(0)
     img, row, col = (torch.randint(0, k, (4096,), device="cuda", generator=gen) for k in (5, cams.height, cams.width))
-    torch.cuda.set_sync_debug_mode("error")
-    try:
+    with cuda_syncs_raise():
         o, d = rays.pixel_rays(img, row, col)
-    finally:
-        torch.cuda.set_sync_debug_mode("default")
     assert torch.isfinite(d).all()
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from helpers import cuda_syncs_raise
 from gridnerf.checkpoint import load_checkpoint, restore_trainer, save_checkpoint
 from gridnerf.configfile import resolve_config
 from gridnerf.errors import CheckpointError
@@ -226,12 +227,9 @@ def test_distillation_step_does_not_sync_on_cuda():
     tr = SimpleNamespace(global_step=0, field=field)
     jd.after_step(tr, o, d, out)  # builds the snapshot (syncs once) and loads the Warp modules
     torch.cuda.synchronize()
-    torch.cuda.set_sync_debug_mode("error")
-    try:
+    with cuda_syncs_raise():
         for s in range(1, 4):
             tr.global_step = s
             jd.after_step(tr, o, d, out)
-    finally:
-        torch.cuda.set_sync_debug_mode(0)
     torch.cuda.synchronize()
     assert jd.steps == 4 and torch.isfinite(jd.last_loss)

@@ -6,6 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from helpers import cuda_syncs_raise
 from gridnerf import ops
 from gridnerf.field import VoxelField
 from gridnerf.occupancy import OccupancyGrid
@@ -241,13 +242,8 @@ def test_capacity_mode_truncates_and_pads_without_sync(device):
     total = int(exact[3])
     assert total > 100
     for cap in (1, total // 3, total, total + 77):
-        if device.type == "cuda":
-            torch.cuda.set_sync_debug_mode("error")
-        try:
+        with cuda_syncs_raise(device.type == "cuda"):
             ray_idx, t0, t1, demand = march(o, d, aabb, bits, table, step, capacity=cap)
-        finally:
-            if device.type == "cuda":
-                torch.cuda.set_sync_debug_mode("default")
         twin = twins.march_torch(o, d, aabb, bits, table, step, capacity=cap)
         assert ray_idx.shape[0] == cap and int(demand) == total
         kept = min(cap, total)

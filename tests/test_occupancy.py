@@ -17,7 +17,7 @@ from gridnerf.ops import build_bitfield, coarsen_bits, decayed_max, level_table,
 from gridnerf.reference import render_rays_dense
 from gridnerf.render import render_rays
 from gridnerf.train import Trainer
-from helpers import HostSyncGuard
+from helpers import HostSyncGuard, cuda_syncs_raise
 from gridnerf import twins
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
@@ -314,12 +314,9 @@ def test_trainer_step_with_occupancy_has_no_host_sync(tiny_scene):
     assert torch.isfinite(loss)
     if torch.cuda.is_available():
         torch.cuda.synchronize()
-        torch.cuda.set_sync_debug_mode("error")
-        try:
+        with cuda_syncs_raise():
             for _ in range(5):
                 trainer.step()
-        finally:
-            torch.cuda.set_sync_debug_mode("default")
 
 
 def test_trained_field_accelerated_matches_dense():

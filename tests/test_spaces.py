@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import assert_error, gridnerf, tiny_config
+from helpers import assert_error, cuda_syncs_raise, gridnerf, tiny_config
 from gridnerf.checkpoint import load_checkpoint
 from gridnerf.config import Config
 from gridnerf.config_rules import validate
@@ -410,12 +410,9 @@ def test_space_training_steps_replay_as_a_graph_without_syncs(space, forward_sce
     sg = tr.step_graph
     assert sg.failure is None and sg.graph is not None, sg.summary()
     replays = sg.replays
-    torch.cuda.set_sync_debug_mode("error")
-    try:
+    with cuda_syncs_raise():
         for _ in range(10):
             tr.step()
-    finally:
-        torch.cuda.set_sync_debug_mode("default")
     assert sg.replays == replays + 10, sg.summary()
 
 

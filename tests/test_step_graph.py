@@ -5,6 +5,7 @@ CUDA only (graphs do not exist on the CPU); the CPU side checks that the trainer
 import pytest
 import torch
 
+from helpers import cuda_syncs_raise
 from gridnerf.config import Config
 from gridnerf.scenes.procedural import make_procedural_scene
 from gridnerf.occupancy import SampleBudget
@@ -112,12 +113,9 @@ def test_cuda_graph_steps_do_not_synchronise(scene):
     train_reporting(trainer, steps=60)
     assert trainer.step_graph.graph is not None, trainer.step_graph.summary()
     replays = trainer.step_graph.replays
-    torch.cuda.set_sync_debug_mode("error")
-    try:
+    with cuda_syncs_raise():
         for _ in range(20):  # includes two occupancy updates
             trainer.step()
-    finally:
-        torch.cuda.set_sync_debug_mode("default")
     assert trainer.step_graph.replays - replays == 20, trainer.step_graph.summary()  # these very steps
 
 
