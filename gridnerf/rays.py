@@ -71,6 +71,12 @@ def unit_directions(dirs: torch.Tensor) -> torch.Tensor:
     return dirs / torch.where(norm > 0, norm, torch.ones_like(norm))
 
 
+def ndc_points(p: torch.Tensor, fx: float, fy: float, width: int, height: int, near: float) -> torch.Tensor:
+    """Points [N, 3] with z < 0 -> their NDC [N, 3]: (-2 fx / W x / z, -2 fy / H y / z, 1 + 2 near / z)."""
+    x, y, z = p.unbind(-1)
+    return torch.stack([(-2.0 * fx / width) * x / z, (-2.0 * fy / height) * y / z, 1.0 + 2.0 * near / z], -1)
+
+
 def ndc_rays(rays_o: torch.Tensor, rays_d: torch.Tensor, fx: float, fy: float, width: int, height: int,
              near: float):
     """NeRF's normalised device coordinates for forward-facing scenes (cameras looking down -z): rays [R, 3]
@@ -82,6 +88,6 @@ def ndc_rays(rays_o: torch.Tensor, rays_d: torch.Tensor, fx: float, fy: float, w
     ox, oy, oz = o.unbind(-1)
     dx, dy, dz = rays_d.unbind(-1)
     ax, ay = -2.0 * fx / width, -2.0 * fy / height
-    o_ndc = torch.stack([ax * ox / oz, ay * oy / oz, 1.0 + 2.0 * near / oz], -1)
+    o_ndc = ndc_points(o, fx, fy, width, height, near)
     d_ndc = torch.stack([ax * (dx / dz - ox / oz), ay * (dy / dz - oy / oz), -2.0 * near / oz], -1)
     return o_ndc, d_ndc

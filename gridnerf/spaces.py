@@ -30,7 +30,7 @@ from .contraction import CONTRACTED_BOX, Contraction, contract, uncontract
 from .errors import ConfigError
 from .field import default_step
 from .marching import BoxMarch, ContractMarch
-from .rays import ndc_rays, unit_directions
+from .rays import ndc_points, ndc_rays, unit_directions
 from .types import RenderOutput
 
 SPACES = ("box", "ndc", "contract")
@@ -109,9 +109,7 @@ class NdcSpace(BoxSpace):
     def world_to_field(self, points):
         """World points [N, 3] in front of the near plane's camera side (frame z < 0) -> NDC [N, 3]."""
         p = (points - self.origin.to(points)) @ self.rotation.to(points)
-        x, y, z = p.unbind(-1)
-        return torch.stack([-2.0 * self.fx / self.width * x / z, -2.0 * self.fy / self.height * y / z,
-                            1.0 + 2.0 * self.near / z], -1)
+        return ndc_points(p, self.fx, self.fy, self.width, self.height, self.near)
 
     def field_to_world(self, points):
         """NDC [N, 3] -> world points [N, 3]; NDC z is held below 1 - NDC_FAR_GAP (z = 1 is infinity)."""
