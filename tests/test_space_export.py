@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from helpers import gridnerf
+from test_spaces import moved_capture  # the same capture in another world frame
 from gridnerf.config import Config
 from gridnerf.contraction import Contraction
 from gridnerf.export import DensityGrid, map_mesh, marching_cubes, read_ply
@@ -26,15 +27,7 @@ def random_rotation(seed: int) -> torch.Tensor:
 @pytest.fixture(scope="module")
 def ndc_space():
     """The NDC space of make_forward_scene's cameras moved into a rotated, shifted world frame."""
-    import dataclasses
-
-    scene = make_forward_scene()
-    rot, shift = random_rotation(5), torch.tensor([1.5, -3.0, 2.0], dtype=torch.float64)
-    c2w = scene.train.cameras.c2w.double().clone()
-    c2w[:, :3, :3] = rot @ c2w[:, :3, :3]
-    c2w[:, :3, 3] = c2w[:, :3, 3] @ rot.T + shift
-    cams = dataclasses.replace(scene.train.cameras, c2w=c2w.float())
-    scene = dataclasses.replace(scene, train=dataclasses.replace(scene.train, cameras=cams))
+    scene = moved_capture(make_forward_scene(), random_rotation(5), torch.tensor([1.5, -3.0, 2.0], dtype=torch.float64))
     cfg = Config()
     cfg.scene.space = "ndc"
     return space_from_config(cfg, scene, torch.device("cpu"))
