@@ -8,16 +8,19 @@
 #   tune      benchmarks/sweep.py on lego_multires: TUNE_VARIANTS (NAME:K=V;K=V ...), a step profile of the
 #             first (TUNE_PROFILE steps, default 20), SWEEP budgets TUNE_BUDGETS (default 10,20,60) on
 #             TUNE_VIEWS test views (default 25); the winner's overrides go to /tmp/best_multires.txt
+#   quality   gridnerf bench, preset lego_quality (the hash grid's 180 s schedule): give it BUDGETS=10,20,60,180
 #   multires  gridnerf bench, preset lego_multires (hash grid), MULTIRES_SETS adds --set overrides
 #             (MULTIRES_SETS=best: the tune part's winner)
 #   hashgrid  the hash grid's forward and backward, with and without a padded sample buffer (hashgrid_bench.py)
 #   mlp       the fused tile MLP against cuBLAS (benchmarks/mlp_bench.py); on 2026-12-25 (H200) it printed
 #             nothing in 200 s (its tile kernels' first compile?): give it PART_S=400 alone
-#   fern      benchmarks/sweep.py on fern images_8 (carry .gpu/fern): configs/llff_gpu.toml and FERN_VARIANTS on it
-#   fernrender  a fern run of configs/llff_gpu.toml (FERN_BUDGETS, default 120 s), then its views rendered
-#             accelerated against the dense reference (gridnerf bench --run ... --compare-dense; carry .gpu/fern)
+#   fern      gridnerf bench on fern images_8 (carry .gpu/fern): configs/llff_gpu.toml, FERN_BUDGETS (default 120 s),
+#             PSNR on the 3 held-out views, then those views rendered accelerated and by the dense reference
+#             (--render-dense: no second run without skipping)
+#   fernsweep benchmarks/sweep.py on fern images_8: configs/llff_gpu.toml and FERN_VARIANTS on it
 #   methods   gridnerf bench --methods (issue 22) on lego_400: METHODS (default nerf,grid-dense,grid,grid-multires),
-#             METHOD_BUDGETS (default 10,30,60), METHOD_VIEWS test views (default 25), one run each
+#             METHOD_BUDGETS (default 10,30,60), METHOD_VIEWS test views (default 25), one run each, into
+#             $OUT/METHOD_OUT (default methods); `gridnerf bench --merge` joins several such folders
 #   peer      torch-ngp beside it (needs .gpu/peer carried: ../shared/tools/peer/README.md)
 # BUDGETS (default 10,20,60), REPEATS (default 3), EVAL_VIEWS (default 0 = all 200), RENDER_VIEWS (default 0 = all).
 # Each part has its own time limit (PART_S, default 280 s) so a cut call still returns what ran.
@@ -64,8 +67,9 @@ for part in $PARTS; do
     mlp)
       timeout "$PART_S" python3 -P benchmarks/mlp_bench.py --out "$OUT/mlp_bench.json" 2>&1 | tee "$OUT/mlp_bench.log" | tail -14
       ;;
-    dense|multires)
+    dense|multires|quality)
       preset=lego; sets=()
+      if [ "$part" = quality ]; then preset=lego_quality; fi
       if [ "$part" = multires ]; then
         preset=lego_multires
         msets=${MULTIRES_SETS:-}
@@ -86,23 +90,21 @@ print(f"  render {a['ms_per_view']:.2f} ms/view, {a['samples_per_ray']:.1f} samp
 PY
       ;;
     fern)
-      # fern images_8 (carry .gpu/fern: benchmarks/gpu_pack.sh packs it), the 3 held-out views, FERN_BUDGETS
-      # (default 120); each of FERN_VARIANTS (NAME:K=V;K=V ...) on top of configs/llff_gpu.toml
+      mkdir -p /tmp/fern && cp -r .gpu/fern/. /tmp/fern/
+      timeout "$PART_S" python3 -P -m gridnerf bench --data /tmp/fern --config llff_gpu --device cuda \
+        --budgets "${FERN_BUDGETS:-120}" --eval-views 0 --render-views 0 --render-dense --repeats 3 \
+        --out "$OUT/fern" 2>&1 | tee "$OUT/fern.log" | grep -v Warning | tail -4
+      ;;
+    fernsweep)
+      # fern images_8, the 3 held-out views, FERN_BUDGETS (default 120); each of FERN_VARIANTS (NAME:K=V;K=V ...)
+      # on top of configs/llff_gpu.toml
       mkdir -p /tmp/fern && cp -r .gpu/fern/. /tmp/fern/
       variants=()
       set -f
       for v in ${FERN_VARIANTS:-llff_gpu: notv:train.tv_weight=0 box:scene.space=box}; do variants+=(--variant "$v"); done
       set +f
       timeout "$PART_S" python3 -P benchmarks/sweep.py --data /tmp/fern --config llff_gpu --budgets "${FERN_BUDGETS:-120}" \
-        --eval-views 0 "${variants[@]}" --out "$OUT/fern.json" 2>&1 | tee "$OUT/fern.log" | grep "^\[" | cut -c1-300
-      ;;
-    fernrender)
-      mkdir -p /tmp/fern && cp -r .gpu/fern/. /tmp/fern/
-      rm -rf /tmp/fern_run
-      timeout "$PART_S" python3 -P -m gridnerf train --config llff_gpu --data /tmp/fern --device cuda --no-progress \
-        --max-seconds "${FERN_BUDGETS:-120}" --out /tmp/fern_run 2>&1 | tail -2
-      timeout "$PART_S" python3 -P -m gridnerf bench --run /tmp/fern_run --device cuda --compare-dense \
-        --render-views 3 --dense-views 3 --repeats 3 --out "$OUT/fernrender" 2>&1 | tee "$OUT/fernrender.log" | tail -4
+        --eval-views 0 "${variants[@]}" --out "$OUT/fernsweep.json" 2>&1 | tee "$OUT/fernsweep.log" | grep "^\[" | cut -c1-300
       ;;
     methods)
       # the no-skip run as [B1] in BENCHMARKS.md, grid-multires as configs/lego_multires.toml
@@ -113,7 +115,7 @@ PY
         --no-skip-set "field.upsample_steps=[1200,2400,3600]" --method-set grid-multires:occupancy.max_samples=524288 \
         --method-set grid-multires:train.steps=12000 --method-set grid-multires:train.batch_rays=8192 \
         --method-set grid-multires:train.lr_grid=0.01 --method-set grid-multires:train.lr_mlp=0.01 \
-        --out "$OUT/methods" 2>&1 | tee "$OUT/methods.log" | grep -v Warning | tail -6
+        --out "$OUT/${METHOD_OUT:-methods}" 2>&1 | tee "$OUT/${METHOD_OUT:-methods}.log" | grep -v Warning | cut -c1-240 | tail -12
       ;;
     peer)
       PEER_EVAL_AT_SECONDS=${BUDGETS} PEER_MAX_TRAIN_SECONDS=$(( ${BUDGETS##*,} + 10 )) \

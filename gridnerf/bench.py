@@ -227,11 +227,12 @@ def _train_curve(name, cfg, scene, budgets, eval_views, bench, save, log):
 
 def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, render_views: int,
               eval_views: int, trainer=None, log=print, dense_views: int | None = None,
-              compare_views: int = 2, no_skip_cfg=None, repeats: int = 1) -> dict:
+              compare_views: int = 2, no_skip_cfg=None, repeats: int = 1, render_dense: bool = False) -> dict:
     """The whole benchmark; writes out/bench.json (after every stage, so a cut-off run keeps what it
     measured), out/bench.png and out/compare_NNN.png (write_comparisons), and returns the dict.
-    no_skip_cfg: the config of the run without skipping (default: cfg with the occupancy grid off).
-    repeats: timed passes over the rendered views (the median pass is reported)."""
+    compare_dense: render with the dense reference too and train a run without skipping; render_dense: only
+    the dense render. no_skip_cfg: the config of the run without skipping (default: cfg with the occupancy
+    grid off). repeats: timed passes over the rendered views (the median pass is reported)."""
     out.mkdir(parents=True, exist_ok=True)
     bench = {"date": time.strftime("%Y-%m-%d %H:%M"), "scene": scene.name}
 
@@ -259,7 +260,7 @@ def run_bench(cfg, scene, out: Path, budgets: list[float], compare_dense: bool, 
     save()
     if trainer.estimator is not None and hasattr(trainer.estimator, "occupied_fraction"):
         bench["occupied_fraction"] = float(trainer.estimator.occupied_fraction())
-    if compare_dense:
+    if compare_dense or render_dense:
         log("bench: rendering test views (dense reference)")
         bench["dense"] = time_render(trainer, "test", "dense", render_views if dense_views is None else dense_views,
                                      repeats)

@@ -150,6 +150,37 @@ def equal_psnr(bench: dict, reference: str = "nerf") -> dict | None:
     return {"reference": reference, "psnr": last["psnr"], "seconds": last["seconds"], "methods": reach}
 
 
+def save_views(images: dict, path: Path) -> None:
+    """The report's test views {names, gt: [H, W, 3], methods: {name: [[H, W, 3], ...]}} as float16 arrays in
+    one .npz (gt_I, NAME/I), so `gridnerf bench --merge` can rebuild a report from several bench folders."""
+    import io
+
+    import numpy as np
+
+    arrays = {"names": np.array(images["names"])}
+    arrays.update({f"gt/{i}": np.asarray(g, np.float16) for i, g in enumerate(images["gt"])})
+    for name, views in images["methods"].items():
+        arrays.update({f"{name}/{i}": np.asarray(v, np.float16) for i, v in enumerate(views)})
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_views(path: Path) -> dict:
+    """save_views' file -> the images dict (float32 arrays)."""
+    import numpy as np
+
+    with np.load(path, allow_pickle=False) as z:
+        names = [str(n) for n in z["names"]]
+        images = {"names": names, "gt": [z[f"gt/{i}"].astype(np.float32) for i in range(len(names))], "methods": {}}
+        for key in z.files:
+            name, _, i = key.rpartition("/")
+            if name and name != "gt":
+                images["methods"].setdefault(name, {})[int(i)] = z[key].astype(np.float32)
+    images["methods"] = {n: [v[i] for i in sorted(v)] for n, v in images["methods"].items()}
+    return images
+
+
 def _free(device: torch.device) -> None:
     gc.collect()  # the last method's memory (reference cycles included) before the next allocates
     if device.type == "cuda":
@@ -159,7 +190,8 @@ def _free(device: torch.device) -> None:
 def run_methods_bench(cfgs: dict, base, scene, out: Path, budgets: list[float], eval_views: int = 0,
                       render_views: int = 0, repeats: int = 1, compare_views: int = 2, log=print) -> dict:
     """Train and measure each method of `cfgs` ({name: Config}) in turn on `scene`; writes out/bench.json
-    after every method (a cut-off run keeps what it measured), then out/report.html.
+    and out/views.npz (save_views) after every method (a cut-off run keeps what it measured), then
+    out/report.html.
     `base`: the bench's config before the methods' keys (each method records what it changed)."""
     from .bench_report import write_report
 
@@ -204,6 +236,7 @@ def run_methods_bench(cfgs: dict, base, scene, out: Path, budgets: list[float], 
         bench["time_to_psnr"][name] = curve
         bench["equal_psnr"] = equal_psnr(bench)
         save()
+        save_views(images, out / "views.npz")
         del trainer, res
     write_report(bench, images, out / "report.html")
     return bench

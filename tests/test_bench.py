@@ -64,3 +64,15 @@ def test_bench_no_skip_set_needs_a_training_bench_with_compare_dense(tmp_path):
     assert_error(gridnerf(*common, "--set", "occupancy.enabled=false", "--no-skip-set", "train.batch_rays=64",
                           "--out", tmp_path / "b"), "does not skip")
     assert not (tmp_path / "b").exists()
+
+
+def test_bench_render_dense_renders_the_reference_without_a_run_without_skipping(tmp_path):
+    out = tmp_path / "bench"
+    rc, stdout, err = gridnerf("bench", "--scene", "sphere", "--config", "tiny", "--render-dense", "--budgets", "1",
+                               "--render-views", "1", "--eval-views", "1", "--repeats", "1", "--device", "cpu",
+                               "--out", out)
+    assert rc == 0, err
+    bench = json.loads((out / "bench.json").read_text())
+    assert set(bench["time_to_psnr"]) == {"skipping"}  # no second training run
+    assert bench["dense"]["samples_per_ray"] > bench["accelerated"]["samples_per_ray"] > 0
+    assert bench["speedup"] > 0 and "speedup" in stdout

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from helpers import assert_error, gridnerf
 
-from gridnerf.bench_methods import equal_psnr
+from gridnerf.bench_methods import equal_psnr, load_views, save_views
 from gridnerf.bench_report import write_report
 
 pytestmark = pytest.mark.usefixtures("one_cli_thread")
@@ -61,6 +61,16 @@ def test_equal_psnr_names_where_each_method_reaches_the_reference():
     # grid-dense starts at 20 dB (> nerf's 19.6 at 10 s): its first point; grid likewise
     assert eq["methods"] == {"grid-dense": 0.98, "grid": 0.98}
     assert equal_psnr({"methods": {"grid": bench["methods"]["grid"]}}) is None
+
+
+def test_views_file_keeps_every_method_s_views_to_half_precision(tmp_path):
+    _, images = fake_bench()
+    save_views(images, tmp_path / "views.npz")
+    back = load_views(tmp_path / "views.npz")
+    assert back["names"] == images["names"] and list(back["methods"]) == list(images["methods"])
+    every = images["gt"] + sum(images["methods"].values(), [])
+    for got, want in zip(back["gt"] + sum(back["methods"].values(), []), every):
+        assert got.dtype == np.float32 and np.abs(got - want).max() < 1e-3
 
 
 def test_report_is_self_contained_with_plots_table_and_views(tmp_path):
@@ -139,6 +149,9 @@ def test_bench_methods_trains_every_method_into_one_bench_and_report(tmp_path):
     html = (out / "report.html").read_text()
     assert len(decoded_images(html)) == 2 + 2 * (1 + 2 * 4)
     assert "grid-multires" in stdout and "report.html" in stdout
+    views = load_views(out / "views.npz")  # what `bench --merge` rebuilds a report from
+    assert list(views["methods"]) == list(bench["methods"]) and len(views["gt"]) == 2
+    assert all(len(v) == 2 and v[0].shape == views["gt"][0].shape for v in views["methods"].values())
 
 
 def test_source_commit_outside_git_reads_the_environment(monkeypatch):

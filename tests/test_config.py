@@ -24,12 +24,19 @@ def write(path: Path, text: str) -> Path:
 
 # --------------------------------------------------------------------------- presets
 
-@pytest.mark.parametrize("name", ["default", "tiny", "lego", "demo"])
+@pytest.mark.parametrize("name", ["default", "tiny", "lego", "demo", "lego_multires", "lego_quality"])
 def test_shipped_presets_load(name):
-    extra = {"scene": {"source": "spheres"}} if name == "lego" else None
+    extra = {"scene": {"source": "spheres"}} if name.startswith("lego") else None
     cfg = resolve_config(name, extra=extra)
     assert isinstance(cfg, Config)
     validate(cfg)
+
+
+def test_lego_quality_is_the_hash_grid_on_a_longer_schedule():
+    src = {"scene": {"source": "spheres"}}
+    fast, quality = resolve_config("lego_multires", extra=src), resolve_config("lego_quality", extra=src)
+    assert quality.field == fast.field and quality.field.encoding == "multires"
+    assert quality.train.steps > 2 * fast.train.steps
 
 
 def test_lego_needs_data():

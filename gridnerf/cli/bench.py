@@ -9,6 +9,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("bench", help="run time against error: accelerated vs dense, time-to-PSNR")
     p.add_argument("--compare-dense", action="store_true",
                    help="also render with the dense reference and train a run without skipping")
+    p.add_argument("--render-dense", action="store_true",
+                   help="also render with the dense reference, without training a run without skipping")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--data", metavar="PATH", help="dataset folder (Blender or instant-ngp transforms)")
     src.add_argument("--scene", metavar="NAME", help="built-in procedural scene")
@@ -89,7 +91,7 @@ def cmd_bench(args) -> int:
         trainer = None
     bench = run_bench(cfg, scene, out, budgets, args.compare_dense, args.render_views, args.eval_views, trainer,
                       dense_views=args.dense_views, compare_views=args.compare_views, no_skip_cfg=no_skip_cfg,
-                      repeats=args.repeats)
+                      repeats=args.repeats, render_dense=args.render_dense)
     acc = bench["accelerated"]
     check_finite(f"bench {out}", {"the accelerated PSNR": acc["psnr"]})
     print(f"bench ({bench['card']}): accelerated {acc['psnr']:.2f} dB, {acc['ms_per_view']:.1f} ms/view, "

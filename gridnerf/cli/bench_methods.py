@@ -22,8 +22,9 @@ def cmd_bench_methods(args, budgets: list[float]) -> int:
     from ..train import resolve_device, scene_from_config
     from .runs import check_device, quiet_warp
 
-    if args.run or args.compare_dense or args.dense_views is not None:
-        raise ConfigError("--methods trains every method itself: it takes no --run, --compare-dense or --dense-views")
+    if args.run or args.compare_dense or args.render_dense or args.dense_views is not None:
+        raise ConfigError("--methods trains every method itself: it takes no --run, --compare-dense, "
+                          "--render-dense or --dense-views")
     names = parse_methods(args.methods)
     if args.no_skip_set and "grid-dense" not in names:
         raise ConfigError("--no-skip-set configures grid-dense, which --methods does not name")
