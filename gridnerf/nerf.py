@@ -36,6 +36,17 @@ def positional_encoding(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
     return torch.cat([x, torch.sin(xb), torch.cos(xb)], -1)
 
 
+def linear_relu(layer: nn.Linear, h: torch.Tensor) -> torch.Tensor:
+    """relu(layer(h)) [N, out]. Without autograd one fused GEMM whose epilogue adds the bias and clamps
+    (cuBLASLt on CUDA): a separate ReLU reads and writes every activation again, and at NeRF's 256 widths
+    that traffic, not the GEMM, bounds evaluation. Under autocast it runs at autocast's dtype."""
+    if torch.is_grad_enabled():
+        return torch.relu(layer(h))
+    kind = h.device.type
+    dt = torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else h.dtype
+    return torch._addmm_activation(layer.bias.to(dt), h.to(dt), layer.weight.to(dt).t())
+
+
 class NerfMLP(nn.Module):
     """One NeRF network: encoded position [N, P] -> `depth` ReLU layers of `width` (the input concatenated to
     layer `skip`'s activation) -> sigma [N] (ReLU) and a feature that, with the encoded direction [N, D],
@@ -60,7 +71,7 @@ class NerfMLP(nn.Module):
         for i, layer in enumerate(self.layers):
             if self.skip and i == self.skip:
                 h = torch.cat([pos.to(h.dtype), h], -1)
-            h = torch.relu(layer(h))
+            h = linear_relu(layer, h)
         return h
 
     def sigma(self, h: torch.Tensor) -> torch.Tensor:
@@ -68,7 +79,8 @@ class NerfMLP(nn.Module):
 
     def forward(self, pos: torch.Tensor, dirs: torch.Tensor):
         h = self.trunk(pos)
-        rgb = self.color(torch.cat([self.feature(h), dirs.to(h.dtype)], -1))
+        c = linear_relu(self.color[0], torch.cat([self.feature(h), dirs.to(h.dtype)], -1))
+        rgb = self.color[2](c)
         return self.sigma(h), torch.sigmoid(rgb.float())
 
 

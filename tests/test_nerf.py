@@ -54,6 +54,32 @@ def test_the_network_is_the_papers():
     assert ((rgb1 > 0) & (rgb1 < 1)).all() and (sigma1 >= 0).all()
 
 
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_evaluation_s_fused_linear_relu_equals_the_training_path(device):
+    """Without autograd each Linear + ReLU is one GEMM with a ReLU epilogue (nerf.linear_relu); it must give
+    what the autograd path gives: to float32 rounding, and under CUDA's bfloat16 autocast to its rounding."""
+    gen = torch.Generator().manual_seed(3)
+    field = NerfField(torch.tensor([[-1.5] * 3, [1.5] * 3]), MethodConfig()).to(device)
+    for p in field.parameters():  # trained-looking weights, not the init: some units dead, some large
+        p.data.add_(0.05 * torch.randn(p.shape, generator=gen).to(device))
+    x = (torch.rand(4096, 3, generator=gen) * 3 - 1.5).to(device)
+    d = torch.nn.functional.normalize(torch.randn(4096, 3, generator=gen), dim=-1).to(device)
+    sigma_ref, rgb_ref = field.query(x, d)  # grad enabled: torch.relu(layer(h))
+    with torch.no_grad():
+        sigma, rgb = field.query(x, d)
+    assert sigma.dtype == torch.float32 and (sigma_ref > 0).float().mean() > 0.2
+    assert torch.allclose(sigma, sigma_ref, rtol=1e-4, atol=1e-4) and torch.allclose(rgb, rgb_ref, atol=1e-5)
+    if device == "cuda":
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            sigma_ref, rgb_ref = field.query(x, d)
+            with torch.no_grad():
+                sigma, rgb = field.query(x, d)
+        assert torch.allclose(sigma, sigma_ref, rtol=0.05, atol=0.05) and (rgb - rgb_ref).abs().mean() < 5e-3
+
+
 def test_sample_pdf_puts_samples_where_the_weight_is():
     edges = torch.linspace(2.0, 6.0, 9).expand(3, 9).contiguous()  # 8 bins of 0.5
     weights = torch.zeros(3, 8)
