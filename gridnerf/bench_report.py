@@ -130,15 +130,27 @@ table.views td{text-align:center;border:none}table.views img{width:200px;image-r
 img.plot{max-width:48%;margin-right:1%}"""
 
 
+def _runs(method: dict) -> str:
+    """Where a merged method's points came from, when more than one run made them."""
+    if len(method.get("runs", ())) < 2:
+        return ""
+    by_run: dict[str, list[str]] = {}
+    for p in method["curve"]:
+        by_run.setdefault(p["run"], []).append(f"{p['budget']:g} s")
+    return " (" + "; ".join(f"{', '.join(b)} from {html.escape(r)}" for r, b in by_run.items()) + ")"
+
+
 def report_html(bench: dict, images: dict) -> str:
     """The page as a string (see the module docstring); images: {names, gt: [H, W, 3], methods: {name: [...]}}."""
     meta = [("scene", bench["scene"]), ("card", bench.get("card", "?")), ("device", bench.get("device", "?")),
             ("commit", bench.get("commit", "?")), ("date", bench["date"]), ("torch", bench.get("torch", "?")),
             ("budgets (s)", ", ".join(f"{b:g}" for b in bench["budgets"])),
             ("evaluation views", bench["eval_views"]), ("timed render views", bench.get("render_views", "?"))]
+    if bench.get("merged_from"):  # gridnerf.bench_merge: several calls' folders joined
+        meta.append(("merged from", ", ".join(bench["merged_from"])))
     meta_rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>" for k, v in meta)
-    configs = "".join(f"<li><b>{html.escape(n)}</b>: {html.escape('; '.join(m['config']) or 'the base config')}</li>"
-                      for n, m in bench["methods"].items())
+    configs = "".join(f"<li><b>{html.escape(n)}</b>: {html.escape('; '.join(m['config']) or 'the base config')}"
+                      f"{_runs(m)}</li>" for n, m in bench["methods"].items())
     memory = {m["memory"] for m in bench["methods"].values()}
     return f"""<!DOCTYPE html>
 <html><head><meta charset="utf-8"><title>gridnerf bench: {html.escape(bench['scene'])}</title>

@@ -45,6 +45,10 @@ def cmd_bench(args) -> int:
     from ..scenes.source import source_config
     from .runs import check_finite, load_run
 
+    if args.merge:
+        from .bench_methods import cmd_bench_merge
+
+        return cmd_bench_merge(args)
     try:
         budgets = sorted(float(b) for b in args.budgets.split(","))
     except ValueError:

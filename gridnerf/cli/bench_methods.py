@@ -12,6 +12,30 @@ def add_arguments(p) -> None:
                         "same data and budgets; writes bench.json and report.html into --out")
     p.add_argument("--method-set", action="append", default=[], metavar="METHOD:KEY=VALUE",
                    help="override a config key of one method only (with --methods), e.g. nerf:train.batch_rays=1024")
+    p.add_argument("--merge", nargs="+", metavar="DIR",
+                   help="join --methods bench folders (same data, views and card) into one bench.json and "
+                        "report.html in --out, without training")
+
+
+def cmd_bench_merge(args) -> int:
+    """`gridnerf bench --merge DIR DIR ... --out DIR`."""
+    from ..bench_merge import merge_folders
+    from ..errors import ConfigError
+
+    given = [flag for flag, value in (("--data", args.data), ("--scene", args.scene), ("--run", args.run),
+                                      ("--methods", args.methods), ("--set", args.set),
+                                      ("--method-set", args.method_set), ("--no-skip-set", args.no_skip_set),
+                                      ("--compare-dense", args.compare_dense), ("--render-dense", args.render_dense),
+                                      ("--config", args.config)) if value]
+    if given:
+        raise ConfigError(f"--merge joins finished bench folders: it takes no {', '.join(given)}")
+    out = Path(args.out)
+    bench = merge_folders([Path(d) for d in args.merge], out)
+    for name, m in bench["methods"].items():
+        points = ", ".join(f"{p['budget']:g} s {p['psnr']:.2f} dB" for p in m["curve"])
+        print(f"{name}: {points} (from {', '.join(m['runs'])})")
+    print(f"bench --merge ({bench['card']}, {bench['commit']}) -> {out / 'bench.json'}, {out / 'report.html'}")
+    return 0
 
 
 def cmd_bench_methods(args, budgets: list[float]) -> int:

@@ -1,0 +1,86 @@
+"""`gridnerf bench --merge`: --methods bench folders from several calls joined into one bench.json, views.npz
+and report.html; folders that do not compare are refused with one line and nothing written."""
+import json
+
+import pytest
+from helpers import assert_error, gridnerf
+from test_bench_methods import decoded_images, fake_bench
+
+from gridnerf.bench_methods import load_views, save_views
+
+pytestmark = pytest.mark.usefixtures("one_cli_thread")
+
+
+def bench_folder(path, methods, budgets=None, **changes):
+    """A folder as `bench --methods` leaves it (fake figures), methods' curves cut to `budgets`."""
+    bench, images = fake_bench(methods)
+    for m in bench["methods"].values():
+        if budgets is not None:
+            m["curve"] = [dict(p, budget=b, seconds=0.98 * b) for p, b in zip(m["curve"], budgets)]
+    bench.update(changes)
+    path.mkdir(parents=True)
+    (path / "bench.json").write_text(json.dumps(bench))
+    save_views(images, path / "views.npz")
+    return path
+
+
+def test_merge_joins_methods_and_one_method_s_points_from_two_runs(tmp_path):
+    early = bench_folder(tmp_path / "nerf_early", ["nerf"], budgets=[10.0, 30.0, 60.0])
+    late = bench_folder(tmp_path / "nerf_late", ["nerf"], budgets=[300.0])
+    grids = bench_folder(tmp_path / "grids", ["nerf", "grid-dense", "grid"], commit="def5678")
+    json_grids = json.loads((grids / "bench.json").read_text())
+    json_grids["methods"].pop("nerf")
+    (grids / "bench.json").write_text(json.dumps(json_grids))
+    late_json = json.loads((late / "bench.json").read_text())
+    late_json["methods"]["nerf"]["render"]["ms_per_view"] = 477.0  # the figures of the longest run win
+    (late / "bench.json").write_text(json.dumps(late_json))
+    out = tmp_path / "all"
+    rc, stdout, err = gridnerf("bench", "--merge", early, late, grids, "--out", out)
+    assert rc == 0, err
+    bench = json.loads((out / "bench.json").read_text())
+    assert list(bench["methods"]) == ["nerf", "grid-dense", "grid"]
+    nerf = bench["methods"]["nerf"]
+    assert [(p["budget"], p["run"]) for p in nerf["curve"]] == [(10, "nerf_early"), (30, "nerf_early"),
+                                                                 (60, "nerf_early"), (300, "nerf_late")]
+    assert nerf["runs"] == ["nerf_early", "nerf_late"] and nerf["render"]["ms_per_view"] == 477.0
+    assert nerf["psnr"] == nerf["curve"][-1]["psnr"]
+    assert bench["budgets"] == [1.0, 3.0, 10.0, 30.0, 60.0, 300.0]
+    assert bench["commit"] == "abc1234+dirty, def5678" and bench["merged_from"] == ["nerf_early", "nerf_late", "grids"]
+    assert bench["equal_psnr"]["seconds"] == nerf["curve"][-1]["seconds"]
+    assert bench["time_to_psnr"]["grid"] == bench["methods"]["grid"]["curve"]
+    html = (out / "report.html").read_text()
+    assert len(decoded_images(html)) == 2 + 2 * (1 + 2 * 3)
+    assert "merged from" in html and "300 s from nerf_late" in html
+    assert list(load_views(out / "views.npz")["methods"]) == ["nerf", "grid-dense", "grid"]
+    assert "nerf: 10 s" in stdout
+
+
+def test_merge_refuses_folders_that_do_not_compare(tmp_path):
+    a = bench_folder(tmp_path / "a", ["nerf", "grid"])
+    out = tmp_path / "out"
+    assert_error(gridnerf("bench", "--merge", a, bench_folder(tmp_path / "b", ["grid"], card="H200"), "--out", out),
+                 "card", "do not compare")
+    assert_error(gridnerf("bench", "--merge", a, bench_folder(tmp_path / "c", ["grid"], eval_views=200),
+                          "--out", out), "eval_views")
+    assert_error(gridnerf("bench", "--merge", a, bench_folder(tmp_path / "d", ["grid"]), "--out", out),
+                 "grid's 1 s point", "both")
+    e = bench_folder(tmp_path / "e", ["grid"], budgets=[100.0])
+    ej = json.loads((e / "bench.json").read_text())
+    ej["methods"]["grid"]["config"] = ["train.steps: 1 -> 2"]
+    (e / "bench.json").write_text(json.dumps(ej))
+    assert_error(gridnerf("bench", "--merge", a, e, "--out", out), "config differs")
+    (tmp_path / "f").mkdir()
+    assert_error(gridnerf("bench", "--merge", a, tmp_path / "f", "--out", out), "no bench.json")
+    g = bench_folder(tmp_path / "g", ["grid"], budgets=[100.0])
+    (g / "views.npz").unlink()
+    assert_error(gridnerf("bench", "--merge", a, g, "--out", out), "views.npz")
+    h = tmp_path / "h"
+    h.mkdir()
+    (h / "bench.json").write_text('{"scene": "x"}')
+    assert_error(gridnerf("bench", "--merge", a, h, "--out", out), "--methods")
+    assert_error(gridnerf("bench", "--merge", a, "--out", out), "at least two")
+    assert_error(gridnerf("bench", "--merge", a, a, "--out", out), "twice")
+    assert_error(gridnerf("bench", "--merge", a, g, "--out", a), "overwritten")
+    assert_error(gridnerf("bench", "--merge", a, g, "--scene", "sphere", "--out", out), "--scene")
+    assert not out.exists()
+    assert json.loads((a / "bench.json").read_text())["methods"]["grid"]["curve"]  # inputs untouched
