@@ -91,6 +91,7 @@ class OccupancyConfig:
     tighten_box: bool = False        # shrink the occupancy box to the occupied cells once (at tighten_step)
     tighten_step: int = 0            # tighten at the first update past warm-up and this step
     max_samples: int = 1 << 18       # device-side sample budget per training batch
+    march_segments: int = 1          # threads a ray in the training march (the same samples; > 1: more parallel)
 
 
 @dataclass

@@ -77,6 +77,7 @@ RULES: dict[str, tuple] = {
     "occupancy.decay": (_unit_open_closed, "in (0, 1]"),
     "occupancy.threshold": (lambda v: 0 <= v < 1, "in [0, 1) (an opacity of one marching step)"),
     "occupancy.max_samples": (_ge1, ">= 1"),
+    "occupancy.march_segments": (lambda v: 1 <= v <= 256, "in 1 .. 256"),
     "train.steps": (_gt0, "> 0"),
     "train.max_seconds": (_ge0, ">= 0 (0 = no limit)"),
     "train.batch_rays": (_gt0, "> 0"),

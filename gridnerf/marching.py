@@ -15,9 +15,9 @@ class BoxMarch:
     space = None  # render_rays' `space` for this marcher
 
     def march(self, rays_o, rays_d, aabb, bitfield, levels, step: float, capacity=None, k_from=None, limit: int = 0,
-              with_resume: bool = False):
+              with_resume: bool = False, segments: int = 1):
         """ops.march (its signature and results)."""
-        return march(rays_o, rays_d, aabb, bitfield, levels, step, capacity, k_from, limit, with_resume)
+        return march(rays_o, rays_d, aabb, bitfield, levels, step, capacity, k_from, limit, with_resume, segments)
 
     def counts(self, rays_o, rays_d, aabb, bitfield, levels, step: float) -> torch.Tensor:
         """ops.march_counts: samples [R] int32 a rendering march gives each ray."""
@@ -49,7 +49,8 @@ class ContractMarch(BoxMarch):
         self.space = space  # a gridnerf.contraction.Contraction
 
     def march(self, rays_o, rays_d, aabb, bitfield, levels, step: float, capacity=None, k_from=None, limit: int = 0,
-              with_resume: bool = False):
+              with_resume: bool = False, segments: int = 1):
+        """ops.march_contract (one thread a ray: `segments` is the box march's only)."""
         grid = self.space.t_grid(step, rays_o.dtype, rays_o.device)
         return march_contract(rays_o, rays_d, grid, aabb, bitfield, levels, capacity, k_from, limit, with_resume)
 

@@ -48,7 +48,7 @@ class OccupancyGrid(nn.Module):
                  update_every: int = 16, warmup_steps: int = 256, decay: float = 0.95,
                  threshold: float = DEFAULT_THRESHOLD, tighten_box: bool = False, max_samples: int = 1 << 18,
                  early_stop_eps: float = 1e-4, seed: int = 0, tighten_step: int = 0, round_samples: int = 0,
-                 marcher=None):
+                 marcher=None, march_segments: int = 1):
         super().__init__()
         self.marcher = marcher if marcher is not None else BoxMarch()
         aabb = aabb.detach().float().clone()
@@ -65,6 +65,7 @@ class OccupancyGrid(nn.Module):
         self.max_samples = max_samples
         self.early_stop_eps = early_stop_eps
         self.round_samples = round_samples  # rendering marches in rounds of this many samples a ray (0: one pass)
+        self.march_segments = march_segments  # threads a ray in the training march (ops.march's segments)
         self.seed = seed
         self.register_buffer("scene_aabb", aabb)
         self.register_buffer("aabb", aabb.clone())
@@ -90,7 +91,7 @@ class OccupancyGrid(nn.Module):
         """From an OccupancyConfig; `step` is the marching step the threshold refers to."""
         return cls(aabb, cfg.resolution, cfg.levels, step, cfg.update_every, cfg.warmup_steps, cfg.decay,
                    cfg.threshold, cfg.tighten_box, cfg.max_samples, early_stop_eps, seed, cfg.tighten_step,
-                   round_samples, marcher)
+                   round_samples, marcher, cfg.march_segments)
 
     @property
     def resolution(self) -> tuple[int, int, int]:
@@ -277,7 +278,8 @@ class OccupancyGrid(nn.Module):
         """
         if torch.is_grad_enabled():
             ray_idx, t0, t1, self.demand = self.marcher.march(rays_o, rays_d, self.aabb.to(rays_o), self.bitfield,
-                                                              self.levels, step, self.capacity)
+                                                              self.levels, step, self.capacity,
+                                                              segments=self.march_segments)
             return ray_idx, t0, t1
         return self._render_samples(field, rays_o, rays_d, step, decode=False)[:3]
 

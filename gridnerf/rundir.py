@@ -36,7 +36,7 @@ VISIBILITY_HEAD = "visibility.pt"  # the distilled NeRV head (gridnerf distill, 
 # executes: a CUDA graph, the rendering MLPs' precision, rendering rounds, as the chunk and the device).
 RUN_CONTROL_KEYS = ("train.steps", "train.max_seconds", "train.device", "train.log_every", "train.eval_every",
                     "train.checkpoint_every", "render.chunk", "render.chunk_samples", "render.mlp_dtype",
-                    "render.round_samples", "train.cuda_graph")
+                    "render.round_samples", "train.cuda_graph", "occupancy.march_segments")
 
 
 class RunDir:

@@ -246,3 +246,87 @@ def march_write(
         t_end[s] = type(step)(float(k + 1)) * step
         s += 1
         k = next_sample(k + 1, o, d, far, lo, cell, inv, step, bits, levels, n_levels)
+
+
+# -- the same march over ray segments: `segments` threads a ray -----------------------------------------
+# One thread a ray leaves a training step's march at a few thousand threads, each stepping through hundreds
+# of grid cells in turn (latency-bound). Here thread (r, j) marches the j-th of `segments` equal runs of ray
+# r's sample indices; the segments' samples, packed by (r, j), are march_count/march_write's exactly (a
+# sample is taken by its own occupancy test, wherever its search started). No rounds, no limit.
+
+
+@wp.func
+def segment_of_ray(near: Any, far: Any, step: Any, j: int, segments: int):
+    """(first k, far bound) of segment j of a ray: runs of L = ceil(n / segments) sample indices from the
+    ray's first sample, n an over-estimate of its samples; the last segment ends where the ray does."""
+    k0 = first_sample(near, step)
+    n = wp.max(int(wp.ceil(far / step)) - k0 + 1, 1)
+    length = (n + segments - 1) / segments
+    k = k0 + j * length
+    seg_far = far
+    if j + 1 < segments:
+        seg_far = wp.min(far, type(step)(float(k + length)) * step)  # sample_mid(k) < this iff k < k + length
+    return k, seg_far
+
+
+@wp.kernel
+def march_count_segments(
+    rays_o: wp.array2d(dtype=Any),
+    rays_d: wp.array2d(dtype=Any),
+    aabb: wp.array2d(dtype=Any),
+    bits: wp.array(dtype=wp.uint8),
+    levels: wp.array2d(dtype=wp.int32),
+    n_levels: int,
+    step: Any,
+    segments: int,
+    counts: wp.array(dtype=wp.int32),
+):
+    """counts[r * segments + j]: the samples of segment j of ray r (thread r * segments + j)."""
+    tid = wp.tid()
+    r = tid / segments
+    o = ray_at(rays_o, r)
+    d = ray_at(rays_d, r)
+    lo, hi, cell, inv = grid_frame(aabb, levels)
+    near, far = ray_box(o, d, lo, hi)
+    k, seg_far = segment_of_ray(near, far, step, tid - r * segments, segments)
+    n = int(0)
+    k = next_sample(k, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels)
+    while k >= 0:
+        n += 1
+        k = next_sample(k + 1, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels)
+    counts[tid] = n
+
+
+@wp.kernel
+def march_write_segments(
+    rays_o: wp.array2d(dtype=Any),
+    rays_d: wp.array2d(dtype=Any),
+    aabb: wp.array2d(dtype=Any),
+    bits: wp.array(dtype=wp.uint8),
+    levels: wp.array2d(dtype=wp.int32),
+    n_levels: int,
+    step: Any,
+    segments: int,
+    offsets: wp.array(dtype=wp.int32),
+    capacity: int,
+    ray_indices: wp.array(dtype=wp.int32),
+    t_start: wp.array(dtype=Any),
+    t_end: wp.array(dtype=Any),
+):
+    """Segment j of ray r writes its samples from slot offsets[r * segments + j] on; slots at or past
+    `capacity` are dropped."""
+    tid = wp.tid()
+    r = tid / segments
+    o = ray_at(rays_o, r)
+    d = ray_at(rays_d, r)
+    lo, hi, cell, inv = grid_frame(aabb, levels)
+    near, far = ray_box(o, d, lo, hi)
+    k, seg_far = segment_of_ray(near, far, step, tid - r * segments, segments)
+    s = offsets[tid]
+    k = next_sample(k, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels)
+    while k >= 0 and s < capacity:
+        ray_indices[s] = r
+        t_start[s] = type(step)(float(k)) * step
+        t_end[s] = type(step)(float(k + 1)) * step
+        s += 1
+        k = next_sample(k + 1, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels)

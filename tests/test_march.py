@@ -402,3 +402,42 @@ def test_march_in_rounds_matches_twin_and_chains_to_the_whole_march(device, limi
     order = torch.sort(rays, stable=True).indices  # rounds come in t order within each ray
     assert torch.equal(rays[order].int(), whole[0]) and torch.equal(ts[order], whole[1])
     assert len(got) > 1
+
+
+@pytest.mark.parametrize("segments", [2, 5, 16])
+@pytest.mark.parametrize("res,levels", [((5, 7, 3), 3), ((16, 16, 16), 5), ((13, 9, 20), 4)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_march_over_segments_equals_the_march_a_thread_a_ray(device, segments, res, levels, dtype):
+    """segments threads a ray (kernels/march.py's *_segments) give march()'s samples bit for bit: random
+    and degenerate rays (misses, zero-length intervals, rays shorter than a segment a sample), both
+    capacity modes, a sparse and a nearly full grid."""
+    gen = torch.Generator().manual_seed(segments * 7 + sum(res) + levels)
+    for fraction in (0.25, 0.9):
+        bits, table, _ = occupancy_grid(res, levels, device, gen, fraction)
+        o, d = random_rays(600, gen, AABB, dtype)
+        od, dd = degenerate_rays(AABB, dtype)
+        o, d, aabb = torch.cat([o, od]).to(device), torch.cat([d, dd]).to(device), AABB.to(dtype).to(device)
+        for step in (0.0173, 0.31):  # ~100 samples a ray, and fewer samples than segments
+            one = march(o, d, aabb, bits, table, step)
+            with ops.poisoned_outputs():
+                seg = march(o, d, aabb, bits, table, step, segments=segments)
+            assert int(one[3]) > 0 and int(seg[3]) == int(one[3])
+            for a, b in zip(seg[:3], one[:3]):
+                assert torch.equal(a, b)
+            cap = max(1, int(one[3]) * 2 // 3)
+            with cuda_syncs_raise(device.type == "cuda"):
+                seg = march(o, d, aabb, bits, table, step, capacity=cap, segments=segments)
+            ref = march(o, d, aabb, bits, table, step, capacity=cap)
+            for a, b in zip(seg, ref):
+                assert torch.equal(a, b)
+
+
+def test_march_over_segments_leaves_rounds_to_the_march_a_thread_a_ray(device):
+    """k_from / limit / with_resume are the rendering rounds' march: segments does not apply there."""
+    gen = torch.Generator().manual_seed(5)
+    bits, table, _ = occupancy_grid((8, 8, 8), 3, device, gen)
+    o, d = random_rays(100, gen, AABB)
+    o, d, aabb = o.to(device), d.to(device), AABB.to(device)
+    a = march(o, d, aabb, bits, table, 0.02, limit=3, with_resume=True, segments=8)
+    b = march(o, d, aabb, bits, table, 0.02, limit=3, with_resume=True)
+    assert all(torch.equal(x, y) for x, y in zip(a, b)) and len(a) == 5

@@ -196,3 +196,24 @@ def test_cuda_graph_captures_a_batch_the_sample_budget_cut(scene):
     trainer.step()
     assert sg.replays == replays + 1 and trainer.budget.last_rays == sg.rays, summary
     assert rays[-1] == sg.rays
+
+
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+def test_training_march_over_segments_trains_like_one_thread_a_ray(scene, device):
+    """occupancy.march_segments marches the same samples (tests/test_march.py), so on the CPU a run is the
+    same run bit for bit; on CUDA (atomic additions) within a second eager run's noise, graph replay included."""
+    runs = []
+    for segments in (1, 8, 1):
+        cfg = small_config(device, device == "cuda")
+        cfg.train.steps = 60
+        cfg.occupancy.march_segments = segments
+        trainer = Trainer(cfg, scene)
+        losses = []
+        train_reporting(trainer, callback=lambda tr, loss: losses.append(loss))
+        runs.append(torch.stack(losses).cpu())
+    one, seg, again = runs
+    assert torch.isfinite(seg).all() and seg[-1] < seg[0]
+    if device == "cpu":
+        assert torch.equal(seg, one)
+    else:
+        assert float((seg - one).abs().max()) <= 4 * float((again - one).abs().max()) + 1e-4

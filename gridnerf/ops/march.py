@@ -9,7 +9,7 @@ from .occupancy import warp_scalar
 
 
 def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | None = None,
-          k_from: torch.Tensor | None = None, limit: int = 0, with_resume: bool = False):
+          k_from: torch.Tensor | None = None, limit: int = 0, with_resume: bool = False, segments: int = 1):
     """Skipping march through the occupancy bitfield (one Warp thread per ray, count then write pass).
 
     rays_o, rays_d: [R, 3] (float32 or float64); aabb: [2, 3] grid box; bitfield: [bytes] uint8 of every
@@ -21,7 +21,11 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
     Rounds (rendering): k_from [R] int32 starts ray r's march at sample k_from[r] (-1: at the box), and
     limit > 0 takes at most that many samples a ray; with_resume adds resume [R] int32 to the result, the
     k of each ray's first sample left out by the limit (-1: none left), the next round's k_from.
+    segments > 1 (no rounds): `segments` threads a ray, each marching a run of its sample indices
+    (kernels/march.py's *_segments): the same results, more threads for the latency-bound march.
     """
+    if segments > 1 and k_from is None and limit <= 0 and not with_resume:
+        return march_segments(rays_o, rays_d, aabb, bitfield, levels, step, capacity, segments)
     dev, dt = rays_o.device, rays_o.dtype
     rays_o = rays_o.contiguous()
     rays_d = rays_d.to(dt).contiguous()
@@ -30,6 +34,23 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
     head = [rays_o, rays_d, aabb, bitfield.contiguous(), levels, levels.shape[0], warp_scalar(step, dt),
             none if k_from is None else k_from.int().contiguous(), int(limit)]
     return count_and_write(march_kernels.march_count, march_kernels.march_write, head, rays_o, capacity, with_resume)
+
+
+def march_segments(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | None, segments: int):
+    """march() without rounds over `segments` threads a ray -> (ray_indices [S], t_start [S], t_end [S],
+    demand []): march()'s results, bit for bit."""
+    dev, dt = rays_o.device, rays_o.dtype
+    rays_o = rays_o.contiguous()
+    head = [rays_o, rays_d.to(dt).contiguous(), aabb.to(dt).contiguous(), bitfield.contiguous(), levels,
+            levels.shape[0], warp_scalar(step, dt), int(segments)]
+    n = rays_o.shape[0] * segments
+    counts = alloc_output((n,), rays_o, torch.int32)
+    if n:
+        launch(march_kernels.march_count_segments, n, head, [counts], dev)
+    demand, capacity, offsets, ray_indices, t_start, t_end = packed_outputs(counts, rays_o, capacity)
+    if n:
+        launch(march_kernels.march_write_segments, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
+    return ray_indices, t_start, t_end, demand
 
 
 def count_and_write(count_kernel, write_kernel, head: list, rays_o: torch.Tensor, capacity: int | None,
