@@ -107,14 +107,22 @@ PY
         --eval-views 0 "${variants[@]}" --out "$OUT/fernsweep.json" 2>&1 | tee "$OUT/fernsweep.log" | grep "^\[" | cut -c1-300
       ;;
     methods)
-      # the no-skip run as [B1] in BENCHMARKS.md, grid-multires as configs/lego_multires.toml
+      # the no-skip run as [B1] in BENCHMARKS.md, grid-multires as configs/lego_multires.toml (each method's
+      # options only when METHODS names it: bench refuses options of a method it does not run)
+      methods=${METHODS:-nerf,grid-dense,grid,grid-multires}
+      margs=()
+      case ",$methods," in *,grid-dense,*)
+        margs+=(--no-skip-set train.batch_rays=8192 --no-skip-set render.train_step_divisions=384
+                --no-skip-set render.chunk=16384 --no-skip-set train.steps=8000
+                --no-skip-set "field.upsample_steps=[1200,2400,3600]") ;;
+      esac
+      case ",$methods," in *,grid-multires,*)
+        for kv in occupancy.max_samples=524288 occupancy.march_segments=16 train.steps=12000 train.batch_rays=8192 \
+                  train.lr_grid=0.01 train.lr_mlp=0.01; do margs+=(--method-set "grid-multires:$kv"); done ;;
+      esac
       timeout "$PART_S" python3 -P -m gridnerf bench --data /tmp/lego_400 --config lego --device cuda \
-        --methods "${METHODS:-nerf,grid-dense,grid,grid-multires}" --budgets "${METHOD_BUDGETS:-10,30,60}" \
-        --eval-views "${METHOD_VIEWS:-25}" --render-views 5 --repeats 1 --no-skip-set train.batch_rays=8192 \
-        --no-skip-set render.train_step_divisions=384 --no-skip-set render.chunk=16384 --no-skip-set train.steps=8000 \
-        --no-skip-set "field.upsample_steps=[1200,2400,3600]" --method-set grid-multires:occupancy.max_samples=524288 \
-        --method-set grid-multires:train.steps=12000 --method-set grid-multires:train.batch_rays=8192 \
-        --method-set grid-multires:train.lr_grid=0.01 --method-set grid-multires:train.lr_mlp=0.01 \
+        --methods "$methods" --budgets "${METHOD_BUDGETS:-10,30,60}" \
+        --eval-views "${METHOD_VIEWS:-25}" --render-views 5 --repeats 1 "${margs[@]}" \
         --out "$OUT/${METHOD_OUT:-methods}" 2>&1 | tee "$OUT/${METHOD_OUT:-methods}.log" | grep -v Warning | cut -c1-240 | tail -12
       ;;
     peer)
