@@ -180,6 +180,61 @@ def first_of_ray(k_from: wp.array(dtype=wp.int32), r: int, near: Any, step: Any)
     return k
 
 
+@wp.func
+def count_samples(
+    k: int,
+    limit: int,
+    o: Any,
+    d: Any,
+    far: Any,
+    lo: Any,
+    cell: Any,
+    inv: Any,
+    step: Any,
+    bits: wp.array(dtype=wp.uint8),
+    levels: wp.array2d(dtype=wp.int32),
+    n_levels: int,
+):
+    """(samples from sample k on before far, at most `limit` (<= 0: all); the k of the first one left out,
+    -1 when none is left)."""
+    n = int(0)
+    k = next_sample(k, o, d, far, lo, cell, inv, step, bits, levels, n_levels)
+    while k >= 0 and (limit <= 0 or n < limit):
+        n += 1
+        k = next_sample(k + 1, o, d, far, lo, cell, inv, step, bits, levels, n_levels)
+    return n, k
+
+
+@wp.func
+def write_samples(
+    k: int,
+    s: int,
+    end: int,
+    r: int,
+    o: Any,
+    d: Any,
+    far: Any,
+    lo: Any,
+    cell: Any,
+    inv: Any,
+    step: Any,
+    bits: wp.array(dtype=wp.uint8),
+    levels: wp.array2d(dtype=wp.int32),
+    n_levels: int,
+    ray_indices: wp.array(dtype=wp.int32),
+    t_start: wp.array(dtype=Any),
+    t_end: wp.array(dtype=Any),
+):
+    """Ray r's samples from sample k on (before far) into slots s, s + 1, ... before `end`."""
+    k = next_sample(k, o, d, far, lo, cell, inv, step, bits, levels, n_levels)
+    while k >= 0 and s < end:
+        ray_indices[s] = r
+        t_start[s] = type(step)(float(k)) * step
+        t_end[s] = type(step)(float(k + 1)) * step
+        s += 1
+        k = next_sample(k + 1, o, d, far, lo, cell, inv, step, bits, levels, n_levels)
+
+
 @wp.kernel
 def march_count(
     rays_o: wp.array2d(dtype=Any),
@@ -201,11 +256,8 @@ def march_count(
     d = ray_at(rays_d, r)
     lo, hi, cell, inv = grid_frame(aabb, levels)
     near, far = ray_box(o, d, lo, hi)
-    n = int(0)
-    k = next_sample(first_of_ray(k_from, r, near, step), o, d, far, lo, cell, inv, step, bits, levels, n_levels)
-    while k >= 0 and (limit <= 0 or n < limit):
-        n += 1
-        k = next_sample(k + 1, o, d, far, lo, cell, inv, step, bits, levels, n_levels)
+    n, k = count_samples(first_of_ray(k_from, r, near, step), limit, o, d, far, lo, cell, inv, step, bits, levels,
+                         n_levels)
     counts[r] = n
     if resume.shape[0] > 0:  # (empty when the caller does not march in rounds)
         resume[r] = k
@@ -239,13 +291,8 @@ def march_write(
     end = capacity
     if limit > 0:
         end = s + wp.min(limit, capacity - s)  # not min(capacity, s + limit): s + limit may overflow int32
-    k = next_sample(first_of_ray(k_from, r, near, step), o, d, far, lo, cell, inv, step, bits, levels, n_levels)
-    while k >= 0 and s < end:
-        ray_indices[s] = r
-        t_start[s] = type(step)(float(k)) * step
-        t_end[s] = type(step)(float(k + 1)) * step
-        s += 1
-        k = next_sample(k + 1, o, d, far, lo, cell, inv, step, bits, levels, n_levels)
+    write_samples(first_of_ray(k_from, r, near, step), s, end, r, o, d, far, lo, cell, inv,
+                  step, bits, levels, n_levels, ray_indices, t_start, t_end)
 
 
 # -- the same march over ray segments: `segments` threads a ray -----------------------------------------
@@ -289,11 +336,7 @@ def march_count_segments(
     lo, hi, cell, inv = grid_frame(aabb, levels)
     near, far = ray_box(o, d, lo, hi)
     k, seg_far = segment_of_ray(near, far, step, tid - r * segments, segments)
-    n = int(0)
-    k = next_sample(k, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels)
-    while k >= 0:
-        n += 1
-        k = next_sample(k + 1, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels)
+    n, k = count_samples(k, 0, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels)
     counts[tid] = n
 
 
@@ -322,11 +365,5 @@ def march_write_segments(
     lo, hi, cell, inv = grid_frame(aabb, levels)
     near, far = ray_box(o, d, lo, hi)
     k, seg_far = segment_of_ray(near, far, step, tid - r * segments, segments)
-    s = offsets[tid]
-    k = next_sample(k, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels)
-    while k >= 0 and s < capacity:
-        ray_indices[s] = r
-        t_start[s] = type(step)(float(k)) * step
-        t_end[s] = type(step)(float(k + 1)) * step
-        s += 1
-        k = next_sample(k + 1, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels)
+    write_samples(k, offsets[tid], capacity, r, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels,
+                  ray_indices, t_start, t_end)
