@@ -29,7 +29,8 @@ LAYERS: list[tuple[str, ...]] = [
     ("gridnerf.visibility", "gridnerf.relight", "gridnerf.export", "gridnerf.scenes"),
     ("gridnerf.checkpoint", "gridnerf.rundir", "gridnerf.step_graph"),
     ("gridnerf.train",),
-    ("gridnerf.distributed", "gridnerf.bench", "gridnerf.bench_methods", "gridnerf.bench_report", "gridnerf.viewer"),
+    ("gridnerf.distributed", "gridnerf.bench", "gridnerf.bench_methods", "gridnerf.bench_report",
+     "gridnerf.bench_merge", "gridnerf.viewer"),
     ("gridnerf.cli", "gridnerf.viz", "gridnerf.__main__", "gridnerf"),
 ]
 
