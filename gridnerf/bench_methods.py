@@ -152,7 +152,7 @@ def equal_psnr(bench: dict, reference: str = "nerf") -> dict | None:
 
 def save_views(images: dict, path: Path) -> None:
     """The report's test views {names, gt: [H, W, 3], methods: {name: [[H, W, 3], ...]}} as float16 arrays in
-    one .npz (gt_I, NAME/I), so `gridnerf bench --merge` can rebuild a report from several bench folders."""
+    one .npz (keys gt/I and NAME/I), so `gridnerf bench --merge` can rebuild a report from several bench folders."""
     import io
 
     import numpy as np
