@@ -21,7 +21,9 @@
 #   methods   gridnerf bench --methods (issue 22) on lego_400: METHODS (default nerf,grid-dense,grid,grid-multires),
 #             METHOD_BUDGETS (default 10,30,60), METHOD_VIEWS test views (default 25), one run each, into
 #             $OUT/METHOD_OUT (default methods); `gridnerf bench --merge` joins several such folders
-#   peer      torch-ngp beside it (needs .gpu/peer carried: ../shared/tools/peer/README.md)
+#   peerbuild torch-ngp's CUDA extensions built (minutes; carry .gpu/peer, made by ../shared/tools/peer/make-bundle.sh):
+#             $OUT/peer_ext_sm90.tar.gz comes back, for .gpu/peer/prebuilt/ (then later machines skip the build)
+#   peer      torch-ngp beside it at BUDGETS (needs .gpu/peer carried: ../shared/tools/peer/README.md)
 # BUDGETS (default 10,20,60), REPEATS (default 3), EVAL_VIEWS (default 0 = all 200), RENDER_VIEWS (default 0 = all).
 # Each part has its own time limit (PART_S, default 280 s) so a cut call still returns what ran.
 set -uo pipefail
@@ -124,6 +126,9 @@ PY
         --methods "$methods" --budgets "${METHOD_BUDGETS:-10,30,60}" \
         --eval-views "${METHOD_VIEWS:-25}" --render-views 5 --repeats 1 "${margs[@]}" \
         --out "$OUT/${METHOD_OUT:-methods}" 2>&1 | tee "$OUT/${METHOD_OUT:-methods}.log" | grep -v Warning | cut -c1-240 | tail -12
+      ;;
+    peerbuild)
+      timeout "$PART_S" bash .gpu/peer/run_peer.sh /tmp/lego_400 build "" 2>&1 | tee "$OUT/peer_build.log" | tail -4
       ;;
     peer)
       PEER_EVAL_AT_SECONDS=${BUDGETS} PEER_MAX_TRAIN_SECONDS=$(( ${BUDGETS##*,} + 10 )) \
