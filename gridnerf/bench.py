@@ -168,6 +168,13 @@ def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress
         remaining = budget - trainer.train_seconds
         if remaining > 0:
             trainer.train(steps=cfg.train.steps, max_seconds=remaining, callback=count)
+        if points and trainer.global_step == points[-1]["steps"]:
+            # no step since the last point (its schedule ended): the same field, so the same figures, without
+            # evaluating the test views again (a 200-view evaluation of NeRF or the dense grid takes minutes)
+            points.append({**points[-1], "budget": budget})
+            if progress:
+                progress(points[-1])
+            continue
         seconds = max(trainer.train_seconds, 1e-9)
         train_samples = samples.read()  # a host read, outside the training clock
         result = trainer.evaluate("test", max_views=eval_views, with_ssim=with_ssim)

@@ -2,6 +2,7 @@
 import json
 
 import pytest
+import torch
 from helpers import assert_error, gridnerf
 
 pytestmark = pytest.mark.usefixtures("one_cli_thread")
@@ -76,3 +77,23 @@ def test_bench_render_dense_renders_the_reference_without_a_run_without_skipping
     assert set(bench["time_to_psnr"]) == {"skipping"}  # no second training run
     assert bench["dense"]["samples_per_ray"] > bench["accelerated"]["samples_per_ray"] > 0
     assert bench["speedup"] > 0 and "speedup" in stdout
+
+
+def test_budgets_past_the_schedule_repeat_the_last_point_without_evaluating_again(monkeypatch):
+    """A schedule that ends before a budget leaves the field as it was: that budget's point is the last one's
+    (its budget changed), and the test views are not evaluated again."""
+    from gridnerf.bench import time_to_psnr
+    from gridnerf.configfile import resolve_config
+    from gridnerf.train import Trainer, scene_from_config
+
+    cfg = resolve_config("tiny", ["scene.source=sphere", "train.device=cpu", "train.steps=6"])
+    scene = scene_from_config(cfg, torch.device("cpu"))
+    calls = []
+    evaluate = Trainer.evaluate
+    monkeypatch.setattr(Trainer, "evaluate", lambda self, *a, **k: calls.append(k) or evaluate(self, *a, **k))
+    res = time_to_psnr(cfg, scene, [30.0, 60.0, 90.0], eval_views=1)
+    first, *rest = res["points"]
+    assert first["steps"] == 6 and first["seconds"] < 30
+    assert [p["budget"] for p in rest] == [60.0, 90.0]
+    assert all(p == {**first, "budget": p["budget"]} for p in rest)
+    assert len(calls) == 1 + 1  # the warm-up's one view, then the first point only
