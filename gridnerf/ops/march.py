@@ -39,29 +39,25 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
 def march_segments(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | None, segments: int):
     """march() without rounds over `segments` threads a ray -> (ray_indices [S], t_start [S], t_end [S],
     demand []): march()'s results, bit for bit."""
-    dev, dt = rays_o.device, rays_o.dtype
+    dt = rays_o.dtype
     rays_o = rays_o.contiguous()
     head = [rays_o, rays_d.to(dt).contiguous(), aabb.to(dt).contiguous(), bitfield.contiguous(), levels,
             levels.shape[0], warp_scalar(step, dt), int(segments)]
-    n = rays_o.shape[0] * segments
-    counts = alloc_output((n,), rays_o, torch.int32)
-    if n:
-        launch(march_kernels.march_count_segments, n, head, [counts], dev)
-    demand, capacity, offsets, ray_indices, t_start, t_end = packed_outputs(counts, rays_o, capacity)
-    if n:
-        launch(march_kernels.march_write_segments, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
-    return ray_indices, t_start, t_end, demand
+    return count_and_write(march_kernels.march_count_segments, march_kernels.march_write_segments, head, rays_o,
+                           capacity, False, segments)
 
 
 def count_and_write(count_kernel, write_kernel, head: list, rays_o: torch.Tensor, capacity: int | None,
-                    with_resume: bool):
+                    with_resume: bool, per_ray: int = 1):
     """A march's two passes: count_kernel(head..., counts, resume) per ray, the packed buffers, then
-    write_kernel(head..., offsets, capacity, ray_indices, t_start, t_end) -> ops.march's results."""
-    n, dev = rays_o.shape[0], rays_o.device
+    write_kernel(head..., offsets, capacity, ray_indices, t_start, t_end) -> ops.march's results.
+    per_ray > 1: that many threads a ray (the segmented kernels: count_kernel(head..., counts), no rounds),
+    their counts and offsets [R * per_ray] in ray order."""
+    n, dev = rays_o.shape[0] * per_ray, rays_o.device
     counts = alloc_output((n,), rays_o, torch.int32)
     resume = alloc_output((n,), rays_o, torch.int32) if with_resume else torch.empty(0, dtype=torch.int32, device=dev)
     if n:
-        launch(count_kernel, n, head, [counts, resume], dev)
+        launch(count_kernel, n, head, [counts, resume] if per_ray == 1 else [counts], dev)
     demand, capacity, offsets, ray_indices, t_start, t_end = packed_outputs(counts, rays_o, capacity)
     if n:
         launch(write_kernel, n, head + [offsets, capacity], [ray_indices, t_start, t_end], dev)
