@@ -5,7 +5,8 @@ For measurements that do not fit one call (a GPU machine lent for 10 minutes a c
 evaluation views and card in every folder, each method's own config the same wherever it appears. A method in
 several folders (e.g. NeRF's 10-60 s points from one run and its 300 s point from a longer one) gets the union
 of its points, each marked with the folder it came from ("run"), and its other figures (render time, memory,
-steps) from the folder holding its longest budget.
+steps) from the folder holding its longest budget. A merged folder may be merged again: its points keep the
+runs they name, and its own inputs stay in "merged_from".
 """
 from __future__ import annotations
 
@@ -66,16 +67,18 @@ def merge_benches(parts: list[tuple[str, dict, dict]]) -> tuple[dict, dict]:
                     raise ConfigError(f"--merge: {name}'s {p['budget']:g} s point is in both {seen[p['budget']]} "
                                       f"and {label}")
                 seen[p["budget"]] = label
-        curve = sorted(({**p, "run": label} for label, m in held for p in m["curve"]), key=lambda p: p["budget"])
+        curve = sorted(({"run": label, **p} for label, m in held for p in m["curve"]), key=lambda p: p["budget"])
         label, last = max(held, key=lambda lm: max(p["budget"] for p in lm[1]["curve"]))
-        methods[name] = {**last, "curve": curve, "runs": [lb for lb, _ in held], "psnr": curve[-1]["psnr"],
+        runs_of_points = list(dict.fromkeys(p["run"] for p in curve))
+        methods[name] = {**last, "curve": curve, "runs": runs_of_points, "psnr": curve[-1]["psnr"],
                          "ssim": curve[-1].get("ssim", last.get("ssim"))}
         source[name] = label
-    commits = list(dict.fromkeys(b.get("commit", "?") for _, b, _ in parts))
+    commits = list(dict.fromkeys(c for _, b, _ in parts for c in b.get("commit", "?").split(", ")))
+    inputs = [name for label, b, _ in parts for name in b.get("merged_from", [label])]
     merged = {**{k: first.get(k) for k in ("scene", "card", "device", "torch", "eval_views", "render_views",
                                             "repeats")},
               "date": max(b.get("date", "") for _, b, _ in parts) or time.strftime("%Y-%m-%d %H:%M"),
-              "commit": ", ".join(commits), "merged_from": [label for label, _, _ in parts],
+              "commit": ", ".join(commits), "merged_from": list(dict.fromkeys(inputs)),
               "budgets": sorted({p["budget"] for m in methods.values() for p in m["curve"]}),
               "methods": methods, "time_to_psnr": {n: m["curve"] for n, m in methods.items()}}
     merged["equal_psnr"] = equal_psnr(merged)

@@ -55,6 +55,26 @@ def test_merge_joins_methods_and_one_method_s_points_from_two_runs(tmp_path):
     assert "nerf: 10 s" in stdout
 
 
+def test_a_merged_folder_merges_again_keeping_the_runs_its_points_name(tmp_path):
+    first = tmp_path / "first"
+    early = bench_folder(tmp_path / "nerf_early", ["nerf"], budgets=[10.0, 30.0])
+    late = bench_folder(tmp_path / "nerf_late", ["nerf"], budgets=[300.0], commit="def5678")
+    assert gridnerf("bench", "--merge", early, late, "--out", first)[0] == 0
+    grids = bench_folder(tmp_path / "grids", ["grid"], budgets=[2.0, 60.0], commit="0a1b2c3")
+    out = tmp_path / "again"
+    rc, _, err = gridnerf("bench", "--merge", first, grids, "--out", out)
+    assert rc == 0, err
+    bench = json.loads((out / "bench.json").read_text())
+    nerf = bench["methods"]["nerf"]
+    assert [(p["budget"], p["run"]) for p in nerf["curve"]] == [(10, "nerf_early"), (30, "nerf_early"),
+                                                                 (300, "nerf_late")]
+    assert nerf["runs"] == ["nerf_early", "nerf_late"]
+    assert [p["run"] for p in bench["methods"]["grid"]["curve"]] == ["grids", "grids"]
+    assert bench["merged_from"] == ["nerf_early", "nerf_late", "grids"]
+    assert bench["commit"] == "abc1234+dirty, def5678, 0a1b2c3"
+    assert bench["budgets"] == [2.0, 10.0, 30.0, 60.0, 300.0]
+
+
 def test_merge_refuses_folders_that_do_not_compare(tmp_path):
     a = bench_folder(tmp_path / "a", ["nerf", "grid"])
     out = tmp_path / "out"
