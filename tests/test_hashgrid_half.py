@@ -28,7 +28,8 @@ def test_forward_reads_the_rounded_table_and_the_gradient_is_the_float32_one(dev
     (g_half,) = torch.autograd.grad(half, table, g_out)
     (g_full,) = torch.autograd.grad(full, table, g_out)
     assert g_half.dtype == torch.float32
-    torch.testing.assert_close(g_half, g_full, atol=1e-7, rtol=1e-6)  # trilinear weights only: the same sums
+    # the same float32 terms; on CUDA the atomics add them in another order each launch
+    torch.testing.assert_close(g_half, g_full, atol=5e-6, rtol=1e-5)
     with ops.torch_twins():
         twin = ops.hashgrid_encode(table, points, levels, SMALL["table_size"], torch.float16)
         (g_twin,) = torch.autograd.grad(twin, table, g_out)
