@@ -140,6 +140,10 @@ def _runs(method: dict) -> str:
     return " (" + "; ".join(f"{', '.join(b)} from {html.escape(r)}" for r, b in by_run.items()) + ")"
 
 
+def _render_passes(repeats: int) -> str:
+    return "of one timed pass" if repeats == 1 else f"the median of {repeats} timed passes"
+
+
 def report_html(bench: dict, images: dict) -> str:
     """The page as a string (see the module docstring); images: {names, gt: [H, W, 3], methods: {name: [...]}}."""
     meta = [("scene", bench["scene"]), ("card", bench.get("card", "?")), ("device", bench.get("device", "?")),
@@ -163,7 +167,7 @@ def report_html(bench: dict, images: dict) -> str:
 <img class="plot" id="render-psnr" alt="render time against PSNR" src="{render_psnr_plot(bench)}">
 <h2>Figures</h2>
 <p>Test PSNR (dB) when each method's training clock reached each budget (clock paused while evaluating),
-SSIM at the last budget; render time the median of {bench.get('repeats', 1)} timed passes; peak memory:
+SSIM at the last budget; render time {_render_passes(bench.get('repeats', 1))}; peak memory:
 {html.escape(', '.join(sorted(memory)))}.</p>
 {_table(bench)}
 <h3>What each method changed in the base config</h3><ul>{configs}</ul>
