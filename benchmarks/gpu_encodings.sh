@@ -2,8 +2,11 @@
 # The encodings on lego_400, on the GPU machine, after `gpu_session.sh stage1` and `stage2` (warp in
 # /tmp/site, lego_400 in /tmp/lego_400; carry .gpu/lego_c with this call for the whole 200-view test set).
 # PARTS (default "tests dense multires"):
-#   tests     the cuda kernel tests, the hash grid's and the distortion's included (a fresh machine compiles
-#             every kernel: ~300 of them passed in 200 s on 2026-12-25 before the limit; give it PART_S=400)
+#   tests     the cuda kernel tests but the fused MLP's, the hash grid's and the distortion's included (a fresh
+#             machine compiles every kernel: 320 tests ran in ~250 s on an H100 on 2026-12-25); pytest -v, so
+#             a log cut by the limit still names each test's outcome
+#   mlptests  the fused tile MLP's cuda tests (test_mlp.py: float64 tile kernels, slow to compile; 6 of its 27
+#             ran in the ~20 s left of a 270 s tests part): give it a call of its own, PART_S=500
 #   dense     gridnerf bench, preset lego (dense 256^3 x 16 grid)
 #   tune      benchmarks/sweep.py on lego_multires: TUNE_VARIANTS (NAME:K=V;K=V ...), a step profile of the
 #             first (TUNE_PROFILE steps, default 20), SWEEP budgets TUNE_BUDGETS (default 10,20,60) on
@@ -46,10 +49,14 @@ echo "commit $GRIDNERF_COMMIT" | tee -a "$OUT/card.txt"
 for part in $PARTS; do
   case "$part" in
     tests)
-      timeout "$PART_S" python3 -P -m pytest -q -k cuda -p no:cacheprovider tests/test_kernels.py tests/test_render.py \
+      timeout "$PART_S" python3 -P -m pytest -v -rf -k cuda -p no:cacheprovider tests/test_kernels.py tests/test_render.py \
         tests/test_march.py tests/test_occupancy.py tests/test_visibility.py tests/test_encoding.py \
         tests/test_hashgrid.py tests/test_hashgrid_half.py tests/test_distortion.py tests/test_occupancy_rule.py tests/test_step_graph.py \
-        tests/test_grid_adam.py tests/test_fit_box.py tests/test_mlp.py 2>&1 | tee "$OUT/tests_cuda.log" | tail -6
+        tests/test_grid_adam.py tests/test_fit_box.py 2>&1 | tee "$OUT/tests_cuda.log" | grep -E "FAILED|ERROR|passed|failed" | tail -8
+      ;;
+    mlptests)
+      timeout "$PART_S" python3 -P -m pytest -v -rf -k cuda -p no:cacheprovider tests/test_mlp.py 2>&1 \
+        | tee "$OUT/tests_mlp_cuda.log" | grep -E "FAILED|ERROR|passed|failed" | tail -8
       ;;
     tune)
       variants=()
