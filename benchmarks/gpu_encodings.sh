@@ -14,7 +14,8 @@
 #   quality   gridnerf bench, preset lego_quality (the hash grid's 180 s schedule): give it BUDGETS=10,20,60,180
 #   multires  gridnerf bench, preset lego_multires (hash grid), MULTIRES_SETS adds --set overrides
 #             (MULTIRES_SETS=best: the tune part's winner)
-#   hashgrid  the hash grid's forward and backward, with and without a padded sample buffer (hashgrid_bench.py)
+#   hashgrid  the hash grid's forward and backward, with and without a padded sample buffer, and the backward
+#             with 1-16 consecutive points a thread (hashgrid_bench.py --runs), on spread and packed samples
 #   mlp       the fused tile MLP against cuBLAS (benchmarks/mlp_bench.py); on 2026-12-25 (H200) it printed
 #             nothing in 200 s (its tile kernels' first compile?): give it PART_S=400 alone
 #   fern      gridnerf bench on fern images_8 (carry .gpu/fern): configs/llff_gpu.toml, FERN_BUDGETS (default 120 s),
@@ -70,8 +71,10 @@ for part in $PARTS; do
       echo "best: $(cat /tmp/best_multires.txt)"
       ;;
     hashgrid)
-      timeout "$PART_S" python3 -P benchmarks/hashgrid_bench.py --out "$OUT/hashgrid_bench.json" 2>&1 \
-        | tee "$OUT/hashgrid_bench.log" | grep -v Warning | tail -8
+      for spacing in 0 0.0017; do  # [E3]'s spread samples, then samples packed as around a surface
+        timeout "$PART_S" python3 -P benchmarks/hashgrid_bench.py --spacing $spacing --runs 1,2,4,8,16 \
+          --out "$OUT/hashgrid_bench_$spacing.json" 2>&1 | tee "$OUT/hashgrid_bench_$spacing.log" | grep -v Warning | tail -11
+      done
       ;;
     mlp)
       timeout "$PART_S" python3 -P benchmarks/mlp_bench.py --out "$OUT/mlp_bench.json" 2>&1 | tee "$OUT/mlp_bench.log" | tail -14

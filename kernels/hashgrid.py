@@ -4,8 +4,8 @@ The parameters are one flat table [S, F]; level l owns rows offset_l .. offset_l
 N_l + 1 vertices per axis over the unit cube. A level that fits its share of the table (hashed_l == 0)
 stores vertex (x, y, z) densely at row x + y (N+1) + z (N+1)^2; a finer one hashes it:
 (x * 1 ^ y * 2654435761 ^ z * 805459861) mod T in uint32 arithmetic. `levels` [L, 3] int32 holds
-(offset, N, hashed) per level. Points are in [0, 1]^3 (clamped into it). Both kernels launch with dim
-(L, N): neighbouring threads read the same level's table.
+(offset, N, hashed) per level. Points are in [0, 1]^3 (clamped into it). The kernels launch with dim
+(L, N) or (L, N / run): neighbouring threads read the same level's table.
 """
 from typing import Any
 
@@ -122,3 +122,71 @@ def hashgrid_backward(
         w = corner_weight(corner, fx, fy, fz)
         for f in range(n_feat):
             wp.atomic_add(grad_table, r, f, w * grad_out[i, l * n_feat + f])
+
+
+@wp.func
+def corner_weights(fx: Any, fy: Any, fz: Any):
+    """The 8 trilinear weights of a cell (corner bits x, y, z = c >> 2, >> 1, & 1) at fractions f."""
+    return wp.vector(corner_weight(0, fx, fy, fz), corner_weight(1, fx, fy, fz), corner_weight(2, fx, fy, fz),
+                     corner_weight(3, fx, fy, fz), corner_weight(4, fx, fy, fz), corner_weight(5, fx, fy, fz),
+                     corner_weight(6, fx, fy, fz), corner_weight(7, fx, fy, fz))
+
+
+@wp.func
+def zeros8(zero: Any):
+    return wp.vector(zero, zero, zero, zero, zero, zero, zero, zero)
+
+
+@wp.func
+def scatter_cell(grad_table: wp.array2d(dtype=Any), acc: Any, f: int, bx: int, by: int, bz: int, offset: int,
+                 res: int, hashed: int, table_size: int):
+    """Add acc[c] (a cell's summed corner contributions to feature f) to the rows of its 8 corners."""
+    for corner in range(8):
+        r = vertex_row(bx + (corner >> 2), by + ((corner >> 1) & 1), bz + (corner & 1), offset, res, hashed,
+                       table_size)
+        wp.atomic_add(grad_table, r, f, acc[corner])
+
+
+@wp.kernel
+def hashgrid_backward_runs(
+    grad_out: wp.array2d(dtype=Any),
+    points: wp.array2d(dtype=Any),
+    levels: wp.array2d(dtype=wp.int32),
+    table_size: int,
+    run: int,
+    grad_table: wp.array2d(dtype=Any),
+):
+    """hashgrid_backward with a thread for `run` consecutive points of a level: consecutive points in one
+    cell (a ray's samples on the coarse levels) sum their 8 corner contributions in registers and scatter
+    them with one atomic a corner, not one a point. Coarse rows are the ones every ray hits, and atomics to
+    one address serialise. Launch with dim (L, ceil(N / run)); grad_table zeroed before, as there."""
+    l, t = wp.tid()
+    n = points.shape[0]
+    n_feat = grad_table.shape[1]
+    offset = levels[l, 0]
+    res = levels[l, 1]
+    hashed = levels[l, 2]
+    first = t * run
+    last = wp.min(first + run, n)
+    zero = type(points[first, 0])(0.0)
+    for f in range(n_feat):
+        acc = zeros8(zero)
+        cx = int(-1)
+        cy = int(-1)
+        cz = int(-1)
+        for i in range(first, last):
+            g = grad_out[i, l * n_feat + f]
+            if g != zero:  # the unused slots of a sample buffer: skipped, as in hashgrid_backward
+                bx, fx = unit_cell(points[i, 0], res)
+                by, fy = unit_cell(points[i, 1], res)
+                bz, fz = unit_cell(points[i, 2], res)
+                if bx != cx or by != cy or bz != cz:
+                    if cx >= 0:
+                        scatter_cell(grad_table, acc, f, cx, cy, cz, offset, res, hashed, table_size)
+                    acc = zeros8(zero)
+                    cx = bx
+                    cy = by
+                    cz = bz
+                acc = acc + corner_weights(fx, fy, fz) * g
+        if cx >= 0:
+            scatter_cell(grad_table, acc, f, cx, cy, cz, offset, res, hashed, table_size)

@@ -199,6 +199,44 @@ def test_zero_gradients_are_skipped_exactly(device):
     assert int((g_k != 0).sum()) > rows  # not vacuous: most rows received something
 
 
+def ray_ordered_points(n_rays, per_ray, dtype, device, gen):
+    """Samples ray by ray, consecutive in memory as the marcher writes them: short steps, so runs of them
+    share a cell on the coarse levels (and rays start and end mid-run), some outside the box (clamped)."""
+    origin = torch.rand(n_rays, 1, 3, generator=gen, dtype=torch.float64) * 1.2 - 0.1
+    direction = torch.nn.functional.normalize(torch.randn(n_rays, 1, 3, generator=gen, dtype=torch.float64), dim=-1)
+    t = torch.arange(per_ray, dtype=torch.float64).view(1, -1, 1) * 0.013
+    return (origin + t * direction).reshape(-1, 3).to(dtype).to(device)
+
+
+@pytest.mark.parametrize("run", [1, 2, 3, 8, 64])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_backward_runs_sum_shared_cells_to_the_twin_s_gradient(device, run, dtype):
+    """A backward thread over `run` consecutive points (one scatter a cell they share) gives the twin's
+    gradient: ray-ordered samples (long same-cell runs on the coarse levels), random points (few), zero
+    gradients between them (skipped), and a point count that is no multiple of the run."""
+    gen = torch.Generator().manual_seed(run * 5 + (dtype == torch.float64))
+    lv, levels, rows = layout(**SMALL, device=device)
+    points = torch.cat([ray_ordered_points(37, 29, dtype, device, gen), random_points(210, dtype, device, gen)])
+    n = points.shape[0]
+    assert n % 8 and n % 3
+    g_out = (torch.rand(n, 10, generator=gen, dtype=torch.float64) * 2 - 1)
+    g_out[torch.rand(n, generator=gen) < 0.2] = 0.0  # unused slots amid the used ones
+    g_out[5:40, 1::2] = 0.0  # one feature of each level zero
+    g_out = g_out.to(dtype).to(device)
+    table = random_table(rows, 2, dtype, device, gen).requires_grad_(True)
+    (g_t,) = torch.autograd.grad(hashgrid_encode_torch(table, points, levels, SMALL["table_size"]), table, g_out)
+    g_k = ops.hashgrid_table_grad(g_out, points, levels, SMALL["table_size"], table.shape, run=run)
+    tol = 1e-12 if dtype == torch.float64 else 2e-5  # float32: cells' sums added in another order
+    torch.testing.assert_close(g_k, g_t, atol=tol, rtol=tol)
+    assert int((g_k != 0).sum()) > rows // 2
+
+
+def test_backward_run_must_be_positive():
+    _, levels, rows = layout(**SMALL, device=torch.device("cpu"))
+    with pytest.raises(ValueError, match="run"):
+        ops.hashgrid_table_grad(torch.ones(4, 10), torch.rand(4, 3), levels, SMALL["table_size"], (rows, 2), run=0)
+
+
 def test_unused_sample_slots_get_zero_gradient(monkeypatch):
     """A training step with a sample buffer larger than its demand: the encoding's gradient is exactly zero
     on the slots past the demand (so the backward's zero skip takes them all) and not on the used ones."""

@@ -33,14 +33,30 @@ class _HashgridEncode(torch.autograd.Function):
         return grad.to(ctx.table_dtype), None, None, None, None
 
 
+# Consecutive points a backward thread sums before scattering (1: a thread a point), by device type, as
+# measured: 8 is ~1.6x faster than 1 on the CPU (benchmarks/hashgrid_bench.py, 2026-12-25); on CUDA 1 stays
+# until that bench has timed the runs on a GPU (BENCHMARKS.md, "Not measured yet").
+BACKWARD_RUN = {"cpu": 8, "cuda": 1}
+
+
 def hashgrid_table_grad(grad_out: torch.Tensor, points: torch.Tensor, levels: torch.Tensor, table_size: int,
-                        table_shape) -> torch.Tensor:
+                        table_shape, run: int | None = None) -> torch.Tensor:
     """The table's gradient [S, F] (grad_out's dtype: float32 accumulates a float16 table's) from the
-    gradient of an encoding [N, L F] at points [N, 3]: atomic scatter-add."""
+    gradient of an encoding [N, L F] at points [N, 3]: atomic scatter-add. A thread takes `run` consecutive
+    points (default BACKWARD_RUN of the device) and scatters once a cell they share; run 1 is one thread a
+    point."""
+    run = BACKWARD_RUN.get(grad_out.device.type, 1) if run is None else int(run)
+    if run < 1:
+        raise ValueError(f"hashgrid_table_grad: run must be >= 1, not {run}")
     grad = torch.zeros(tuple(table_shape), dtype=grad_out.dtype, device=grad_out.device)
-    if points.shape[0] > 0 and levels.shape[0] > 0:
-        launch(hashgrid_kernels.hashgrid_backward, (levels.shape[0], points.shape[0]),
-               [grad_out, points, levels, table_size], [grad], grad_out.device)
+    n = points.shape[0]
+    if n > 0 and levels.shape[0] > 0:
+        if run == 1:
+            launch(hashgrid_kernels.hashgrid_backward, (levels.shape[0], n),
+                   [grad_out, points, levels, table_size], [grad], grad_out.device)
+        else:
+            launch(hashgrid_kernels.hashgrid_backward_runs, (levels.shape[0], -(-n // run)),
+                   [grad_out, points, levels, table_size, run], [grad], grad_out.device)
     return grad
 
 
