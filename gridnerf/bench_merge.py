@@ -5,8 +5,9 @@ For measurements that do not fit one call (a GPU machine lent for 10 minutes a c
 evaluation views and card in every folder, each method's own config the same wherever it appears. A method in
 several folders (e.g. NeRF's 10-60 s points from one run and its 300 s point from a longer one) gets the union
 of its points, each marked with the folder it came from ("run"), and its other figures (render time, memory,
-steps) from the folder holding its longest budget. A merged folder may be merged again: its points keep the
-runs they name, and its own inputs stay in "merged_from".
+steps) from the folder holding its longest budget, a finished run before one cut off mid-method ("partial":
+its points without render figures; the merged method stays partial only if every run of it was). A merged
+folder may be merged again: its points keep the runs they name, and its own inputs stay in "merged_from".
 """
 from __future__ import annotations
 
@@ -68,10 +69,15 @@ def merge_benches(parts: list[tuple[str, dict, dict]]) -> tuple[dict, dict]:
                                       f"and {label}")
                 seen[p["budget"]] = label
         curve = sorted(({"run": label, **p} for label, m in held for p in m["curve"]), key=lambda p: p["budget"])
-        label, last = max(held, key=lambda lm: max(p["budget"] for p in lm[1]["curve"]))
+        # the other figures from the run of the longest budget, a finished one before a cut one ("partial")
+        label, last = max(held, key=lambda lm: (not lm[1].get("partial"), max(p["budget"] for p in lm[1]["curve"])))
         runs_of_points = list(dict.fromkeys(p["run"] for p in curve))
         methods[name] = {**last, "curve": curve, "runs": runs_of_points, "psnr": curve[-1]["psnr"],
                          "ssim": curve[-1].get("ssim", last.get("ssim"))}
+        if all(m.get("partial") for _, m in held):
+            methods[name]["partial"] = True
+        else:
+            methods[name].pop("partial", None)
         source[name] = label
     commits = list(dict.fromkeys(c for _, b, _ in parts for c in b.get("commit", "?").split(", ")))
     inputs = [name for label, b, _ in parts for name in b.get("merged_from", [label])]

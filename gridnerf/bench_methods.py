@@ -190,8 +190,9 @@ def _free(device: torch.device) -> None:
 def run_methods_bench(cfgs: dict, base, scene, out: Path, budgets: list[float], eval_views: int = 0,
                       render_views: int = 0, repeats: int = 1, compare_views: int = 2, log=print) -> dict:
     """Train and measure each method of `cfgs` ({name: Config}) in turn on `scene`; writes out/bench.json
-    and out/views.npz (save_views) after every method (a cut-off run keeps what it measured), then
-    out/report.html.
+    after every budget point and out/views.npz (save_views) after every method, then out/report.html. A run
+    cut off mid-method keeps what it measured: that method's entry has its points so far and "partial": true
+    (no render figures), which `bench --merge` can join with another run's.
     `base`: the bench's config before the methods' keys (each method records what it changed)."""
     from .bench_report import write_report
 
@@ -209,16 +210,31 @@ def run_methods_bench(cfgs: dict, base, scene, out: Path, budgets: list[float], 
     def save():
         atomic_write_bytes(out / "bench.json", (json.dumps(bench, indent=2) + "\n").encode("utf-8"))
 
+    save_views(images, out / "views.npz")  # the ground truth now: a folder cut in its first method still merges
     for name, cfg in cfgs.items():
         log(f"bench: training {name} for budgets {budgets} s")
-        device = resolve_device(cfg.train.device)
+        device = resolve_device(cfg.train.device)  # the trainer's
+        bench.setdefault("card", device_name(device))
+        bench.setdefault("device", str(device))
         _free(device)
         mem = MemoryPeak(device)
-        res = time_to_psnr(cfg, scene, budgets, eval_views, progress=lambda p: log(f"  {name}: {p}"),
-                           with_ssim=True, on_step=mem.sample)
+        points = []
+
+        def point(p, name=name, cfg=cfg, points=points, mem=mem):
+            points.append(p)
+            peak, kind = mem.read()
+            bench["methods"][name] = {
+                "config": config_diff(base, cfg), "curve": list(points), "partial": True, "steps": p["steps"],
+                "train_seconds": p["seconds"], "psnr": p["psnr"], "ssim": p.get("ssim"),
+                **{k_: p[k_] for k_ in ("samples_per_second", "rays_per_second", "steps_per_second")},
+                "peak_memory_bytes": peak, "memory": kind}
+            bench["time_to_psnr"][name] = list(points)
+            bench["equal_psnr"] = equal_psnr(bench)
+            save()
+            log(f"  {name}: {p}")
+
+        res = time_to_psnr(cfg, scene, budgets, eval_views, progress=point, with_ssim=True, on_step=mem.sample)
         trainer = res["trainer"]
-        bench.setdefault("card", device_name(trainer.device))
-        bench.setdefault("device", str(trainer.device))
         log(f"bench: rendering {name}")
         render = time_render(trainer, "test", "accelerated", render_views, repeats)
         images["methods"][name] = [trainer.render_view(split, i)[0].clamp(0, 1).cpu().numpy() for i in range(k)]

@@ -58,6 +58,8 @@ def render_psnr_plot(bench: dict) -> str:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for name, m in bench["methods"].items():
+        if "render" not in m:  # a run cut before its render timing
+            continue
         ax.plot(m["render"]["ms_per_view"], m["psnr"], "o", markersize=10, label=name)
         ax.annotate(name, (m["render"]["ms_per_view"], m["psnr"]), textcoords="offset points", xytext=(8, 4))
     ax.set(xscale="log", xlabel="render ms a test view (log)", ylabel="test PSNR at the last budget (dB)",
@@ -95,11 +97,12 @@ def _table(bench: dict) -> str:
     for name, m in bench["methods"].items():
         by_budget = {p["budget"]: p["psnr"] for p in m["curve"]}
         cells = "".join(f"<td>{_num(by_budget.get(b), '.2f')}</td>" for b in budgets)
-        r = m["render"]
-        rows.append(f"<tr><td><b>{html.escape(name)}</b></td>{cells}<td>{m['ssim']:.4f}</td><td>{m['steps']}</td>"
+        r = m.get("render", {})
+        label = html.escape(name) + (" (cut)" if m.get("partial") else "")
+        rows.append(f"<tr><td><b>{label}</b></td>{cells}<td>{_num(m.get('ssim'), '.4f')}</td><td>{m['steps']}</td>"
                     f"<td>{m['samples_per_second'] / 1e6:.3g}</td><td>{m['rays_per_second'] / 1e3:.3g}</td>"
-                    f"<td>{r['ms_per_view']:.1f}</td><td>{r['samples_per_ray']:.1f}</td>"
-                    f"<td>{m['peak_memory_bytes'] / 2**20:.0f}</td><td>{m['compile_seconds']:.1f}</td></tr>")
+                    f"<td>{_num(r.get('ms_per_view'), '.1f')}</td><td>{_num(r.get('samples_per_ray'), '.1f')}</td>"
+                    f"<td>{m['peak_memory_bytes'] / 2**20:.0f}</td><td>{_num(m.get('compile_seconds'), '.1f')}</td></tr>")
     return (f"<table><tr><th>method</th>{head}<th>SSIM (last)</th><th>steps</th><th>train M samples/s</th>"
             f"<th>train k rays/s</th><th>render ms/view</th><th>samples/ray (render)</th>"
             f"<th>peak memory MiB</th><th>compile s</th></tr>{''.join(rows)}</table>")

@@ -75,6 +75,60 @@ def test_a_merged_folder_merges_again_keeping_the_runs_its_points_name(tmp_path)
     assert bench["budgets"] == [2.0, 10.0, 30.0, 60.0, 300.0]
 
 
+def test_a_run_cut_mid_method_keeps_its_points_and_merges_with_the_rest(tmp_path, monkeypatch):
+    """A `--methods` run stopped during its second method (a device call's time limit) leaves bench.json with
+    the first method whole and the second's points so far ("partial", no render figures) and views.npz; a
+    later run of the second method's remaining budget merges with it into a finished method."""
+    import gridnerf.bench_methods as bench_methods
+
+    real = bench_methods.time_to_psnr
+
+    def cut_in_multires(cfg, scene, budgets, eval_views=0, progress=None, **kw):
+        def stop_after_first(point):
+            progress(point)
+            raise KeyboardInterrupt
+        return real(cfg, scene, budgets, eval_views, progress=stop_after_first if cfg.field.encoding == "multires"
+                    else progress, **kw)
+
+    tiny = ["--scene", "sphere", "--config", "tiny", "--eval-views", "1", "--render-views", "1", "--repeats", "1",
+            "--device", "cpu", "--method-set", "grid-multires:field.log2_table_size=10",
+            "--method-set", "grid-multires:field.levels=4"]
+    monkeypatch.setattr(bench_methods, "time_to_psnr", cut_in_multires)
+    cut = tmp_path / "cut"
+    rc, _, err = gridnerf("bench", "--methods", "grid,grid-multires", "--budgets", "0.3,0.6", *tiny, "--out", cut)
+    assert rc != 0 and "Traceback" not in err
+    monkeypatch.setattr(bench_methods, "time_to_psnr", real)
+    bench = json.loads((cut / "bench.json").read_text())
+    grid, multires = bench["methods"]["grid"], bench["methods"]["grid-multires"]
+    assert "partial" not in grid and grid["render"]["ms_per_view"] > 0 and len(grid["curve"]) == 2
+    assert multires["partial"] is True and "render" not in multires
+    assert [p["budget"] for p in multires["curve"]] == [0.3] and multires["psnr"] == multires["curve"][0]["psnr"]
+    assert bench["card"].startswith("CPU") and not (cut / "report.html").exists()
+    assert list(load_views(cut / "views.npz")["methods"]) == ["grid"]
+    rest = tmp_path / "rest"
+    assert gridnerf("bench", "--methods", "grid-multires", "--budgets", "0.6", *tiny, "--out", rest)[0] == 0
+    out = tmp_path / "all"
+    rc, stdout, err = gridnerf("bench", "--merge", cut, rest, "--out", out)
+    assert rc == 0, err
+    merged = json.loads((out / "bench.json").read_text())["methods"]["grid-multires"]
+    assert [(p["budget"], p["run"]) for p in merged["curve"]] == [(0.3, "cut"), (0.6, "rest")]
+    assert "partial" not in merged and merged["render"]["ms_per_view"] > 0
+    assert "grid-multires (cut)" not in (out / "report.html").read_text()
+    # a cut method merged with nothing else stays cut, and the report says so
+    other = tmp_path / "other"  # rest's run under another method's name
+    other.mkdir()
+    rest_json = json.loads((rest / "bench.json").read_text())
+    rest_json["methods"] = {"grid-dense": rest_json["methods"]["grid-multires"]}
+    (other / "bench.json").write_text(json.dumps(rest_json))
+    views = load_views(rest / "views.npz")
+    views["methods"] = {"grid-dense": views["methods"]["grid-multires"]}
+    save_views(views, other / "views.npz")
+    alone = tmp_path / "alone"
+    assert gridnerf("bench", "--merge", cut, other, "--out", alone)[0] == 0
+    assert json.loads((alone / "bench.json").read_text())["methods"]["grid-multires"]["partial"] is True
+    assert "grid-multires (cut)" in (alone / "report.html").read_text()
+
+
 def test_merge_refuses_folders_that_do_not_compare(tmp_path):
     a = bench_folder(tmp_path / "a", ["nerf", "grid"])
     out = tmp_path / "out"

@@ -140,7 +140,7 @@ def test_bench_methods_trains_every_method_into_one_bench_and_report(tmp_path):
         assert all(p["psnr"] > 5 and 0 < p["ssim"] <= 1 and p["steps"] > 0 for p in m["curve"]), name
         assert m["samples_per_second"] > m["rays_per_second"] > 0 and m["render"]["ms_per_view"] > 0, name
         assert m["peak_memory_bytes"] > 2**20 and m["memory"] == "process RSS (sampled)", name
-        assert bench["time_to_psnr"][name] == m["curve"]
+        assert bench["time_to_psnr"][name] == m["curve"] and "partial" not in m
     changed = {n: sorted(line.split(":")[0] for line in m["config"]) for n, m in bench["methods"].items()}
     assert changed["grid"] == [] and changed["grid-dense"] == ["occupancy.enabled"]
     assert "field.encoding" in changed["grid-multires"] and "method.name" in changed["nerf"]
