@@ -35,6 +35,16 @@ def vertex_row(x: int, y: int, z: int, offset: int, res: int, hashed: int, table
 
 
 @wp.func
+def cell_rows(bx: int, by: int, bz: int, offset: int, res: int, hashed: int, table_size: int):
+    """Table rows of the 8 corners of cell (bx, by, bz) (corner bits x, y, z = c >> 2, >> 1, & 1)."""
+    rows = vec8i()
+    for corner in range(8):
+        rows[corner] = vertex_row(bx + (corner >> 2), by + ((corner >> 1) & 1), bz + (corner & 1), offset, res,
+                                  hashed, table_size)
+    return rows
+
+
+@wp.func
 def unit_cell(c: Any, res: int):
     """A unit coordinate clamped into [0, 1], scaled by res: (lower vertex, fraction) of its cell."""
     zero = type(c)(0.0)
@@ -75,10 +85,7 @@ def hashgrid_forward(
     bx, fx = unit_cell(points[i, 0], res)
     by, fy = unit_cell(points[i, 1], res)
     bz, fz = unit_cell(points[i, 2], res)
-    rows = vec8i()
-    for corner in range(8):  # the rows once, not once a feature
-        rows[corner] = vertex_row(bx + (corner >> 2), by + ((corner >> 1) & 1), bz + (corner & 1), offset, res,
-                                  hashed, table_size)
+    rows = cell_rows(bx, by, bz, offset, res, hashed, table_size)  # once, not once a feature
     n_feat = table.shape[1]
     for f in range(n_feat):
         acc = type(fx)(0.0)
@@ -116,12 +123,11 @@ def hashgrid_backward(
     bx, fx = unit_cell(points[i, 0], res)
     by, fy = unit_cell(points[i, 1], res)
     bz, fz = unit_cell(points[i, 2], res)
+    rows = cell_rows(bx, by, bz, offset, res, hashed, table_size)
     for corner in range(8):
-        r = vertex_row(bx + (corner >> 2), by + ((corner >> 1) & 1), bz + (corner & 1), offset, res, hashed,
-                       table_size)
         w = corner_weight(corner, fx, fy, fz)
         for f in range(n_feat):
-            wp.atomic_add(grad_table, r, f, w * grad_out[i, l * n_feat + f])
+            wp.atomic_add(grad_table, rows[corner], f, w * grad_out[i, l * n_feat + f])
 
 
 @wp.func
@@ -141,10 +147,9 @@ def zeros8(zero: Any):
 def scatter_cell(grad_table: wp.array2d(dtype=Any), acc: Any, f: int, bx: int, by: int, bz: int, offset: int,
                  res: int, hashed: int, table_size: int):
     """Add acc[c] (a cell's summed corner contributions to feature f) to the rows of its 8 corners."""
+    rows = cell_rows(bx, by, bz, offset, res, hashed, table_size)
     for corner in range(8):
-        r = vertex_row(bx + (corner >> 2), by + ((corner >> 1) & 1), bz + (corner & 1), offset, res, hashed,
-                       table_size)
-        wp.atomic_add(grad_table, r, f, acc[corner])
+        wp.atomic_add(grad_table, rows[corner], f, acc[corner])
 
 
 @wp.kernel
