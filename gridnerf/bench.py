@@ -224,9 +224,17 @@ def plot(bench: dict, path: Path) -> None:
 
 
 def _train_curve(name, cfg, scene, budgets, eval_views, bench, save, log):
-    """Time-to-PSNR of one variant into bench["time_to_psnr"][name] (saved); returns its trainer."""
-    res = time_to_psnr(cfg, scene, budgets, eval_views, progress=lambda p: log(f"  {name}: {p}"))
-    bench.setdefault("time_to_psnr", {})[name] = res["points"]
+    """Time-to-PSNR of one variant into bench["time_to_psnr"][name], saved at every budget point (a run
+    cut off keeps the points it reached); returns its trainer."""
+    curve = bench.setdefault("time_to_psnr", {})[name] = []
+
+    def point(p):
+        curve.append(p)
+        save()
+        log(f"  {name}: {p}")
+
+    res = time_to_psnr(cfg, scene, budgets, eval_views, progress=point)
+    bench["time_to_psnr"][name] = res["points"]
     bench[f"compile_seconds_{name}"] = res["compile_seconds"]
     save()
     return res["trainer"]

@@ -97,3 +97,26 @@ def test_budgets_past_the_schedule_repeat_the_last_point_without_evaluating_agai
     assert [p["budget"] for p in rest] == [60.0, 90.0]
     assert all(p == {**first, "budget": p["budget"]} for p in rest)
     assert len(calls) == 1 + 1  # the warm-up's one view, then the first point only
+
+
+def test_a_bench_cut_during_training_keeps_the_points_it_reached(tmp_path, monkeypatch):
+    """bench.json is written at every budget point: a run stopped after its first point (a device call's time
+    limit) leaves that point on disk, with no half-written file."""
+    import gridnerf.bench as bench_module
+
+    real = bench_module.time_to_psnr
+
+    def stop_after_first_point(cfg, scene, budgets, eval_views=0, progress=None, **kw):
+        def stop(point):
+            progress(point)
+            raise KeyboardInterrupt
+        return real(cfg, scene, budgets, eval_views, progress=stop, **kw)
+
+    monkeypatch.setattr(bench_module, "time_to_psnr", stop_after_first_point)
+    out = tmp_path / "bench"
+    rc, _, err = gridnerf("bench", "--scene", "sphere", "--config", "tiny", "--budgets", "0.3,0.6", "--eval-views",
+                          "1", "--render-views", "1", "--repeats", "1", "--device", "cpu", "--out", out)
+    assert rc != 0 and "Traceback" not in err
+    curve = json.loads((out / "bench.json").read_text())["time_to_psnr"]["skipping"]
+    assert [p["budget"] for p in curve] == [0.3] and curve[0]["psnr"] > 5 and curve[0]["steps"] > 0
+    assert not any(p.name.startswith(".") or p.suffix == ".tmp" for p in out.iterdir())
