@@ -6,8 +6,9 @@
 #             machine compiles every kernel: 320 tests ran in ~250 s on an H100 on 2026-12-25); pytest -v, so
 #             a log cut by the limit still names each test's outcome
 #   mlptests  the fused tile MLP's cuda tests (test_mlp.py, 27 of them): on 2026-12-25 (H100) the first did not
-#             finish in ~200 s, twice (a tile kernel's compile, or a hang: not diagnosed); give it a call of
-#             its own, PART_S=500
+#             finish in ~200 s, twice (likely the cuBLASDx LTO compile of each tile_matmul shape: ~12 s a
+#             GEMM cold in Warp's issues 507 and 809; a hang is not ruled out); give it a call of its own,
+#             PART_S=500
 #   dense     gridnerf bench, preset lego (dense 256^3 x 16 grid)
 #   tune      benchmarks/sweep.py on lego_multires: TUNE_VARIANTS (NAME:K=V;K=V ...), a step profile of the
 #             first (TUNE_PROFILE steps, default 20), SWEEP budgets TUNE_BUDGETS (default 10,20,60) on
