@@ -45,8 +45,9 @@ if [ -d .gpu/lego_c ]; then cp -r .gpu/lego_c/. /tmp/lego_400/; fi
 rm -f /tmp/lego_400/transforms_val.json  # the carried json has no val images
 python3 -m pip install -q --no-deps --no-build-isolation --no-index --upgrade --target /tmp/site . 2>&1 | tail -2
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/card.txt"
-# a source snapshot (git archive) has no .git: its commit.txt names the commit, and bench.json reads it
-GRIDNERF_COMMIT=$(git rev-parse --short HEAD 2>/dev/null || cat commit.txt 2>/dev/null || echo unknown)
+# a source snapshot (git archive) has no .git: its commit.txt names the commit (or the caller sets
+# GRIDNERF_COMMIT, as gpu_issue19.sh does from .gpu/commit.txt), and bench.json reads it
+GRIDNERF_COMMIT=${GRIDNERF_COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || cat commit.txt 2>/dev/null || echo unknown)}
 export GRIDNERF_COMMIT
 echo "commit $GRIDNERF_COMMIT" | tee -a "$OUT/card.txt"
 for part in $PARTS; do
