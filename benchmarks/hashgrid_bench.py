@@ -55,7 +55,7 @@ def median_ms(fn, repeats: int, device) -> float:
     return statistics.median(times)
 
 
-def main() -> None:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rays", type=int, default=8192)
     ap.add_argument("--per-ray", type=int, default=24)
@@ -63,7 +63,7 @@ def main() -> None:
     ap.add_argument("--runs", default="1,4,8,16", help="backward runs to time (comma-separated)")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--out", default="")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     table_size = 2 ** 19
     lv = hashgrid_layout(16, 16, 2048, table_size)
@@ -95,7 +95,8 @@ def main() -> None:
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
