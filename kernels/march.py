@@ -171,6 +171,17 @@ def grid_frame(aabb: wp.array2d(dtype=Any), levels: wp.array2d(dtype=wp.int32)):
 
 
 @wp.func
+def ray_in_grid(rays_o: wp.array2d(dtype=Any), rays_d: wp.array2d(dtype=Any), aabb: wp.array2d(dtype=Any),
+                levels: wp.array2d(dtype=wp.int32), r: int):
+    """Ray r and the grid it marches: (o, d, lo, cell size, cells per unit length, near, far)."""
+    o = ray_at(rays_o, r)
+    d = ray_at(rays_d, r)
+    lo, hi, cell, inv = grid_frame(aabb, levels)
+    near, far = ray_box(o, d, lo, hi)
+    return o, d, lo, cell, inv, near, far
+
+
+@wp.func
 def first_of_ray(k_from: wp.array(dtype=wp.int32), r: int, near: Any, step: Any):
     """Where ray r's search starts: its first sample in the box, or k_from[r] when that lies further on
     (a march resumed in rounds; -1 = from the start; an empty k_from: every ray from the start)."""
@@ -252,10 +263,7 @@ def march_count(
     """counts[r]: ray r's samples from k_from[r] on, at most `limit` (<= 0: all); resume[r] (when resume is
     not empty): the k of its first sample left out by the limit, -1 when none is left."""
     r = wp.tid()
-    o = ray_at(rays_o, r)
-    d = ray_at(rays_d, r)
-    lo, hi, cell, inv = grid_frame(aabb, levels)
-    near, far = ray_box(o, d, lo, hi)
+    o, d, lo, cell, inv, near, far = ray_in_grid(rays_o, rays_d, aabb, levels, r)
     n, k = count_samples(first_of_ray(k_from, r, near, step), limit, o, d, far, lo, cell, inv, step, bits, levels,
                          n_levels)
     counts[r] = n
@@ -283,10 +291,7 @@ def march_write(
     """Ray r writes its samples (march_count's: from k_from[r], at most `limit`) from slot offsets[r] on;
     slots at or past `capacity` are dropped."""
     r = wp.tid()
-    o = ray_at(rays_o, r)
-    d = ray_at(rays_d, r)
-    lo, hi, cell, inv = grid_frame(aabb, levels)
-    near, far = ray_box(o, d, lo, hi)
+    o, d, lo, cell, inv, near, far = ray_in_grid(rays_o, rays_d, aabb, levels, r)
     s = offsets[r]
     end = capacity
     if limit > 0:
@@ -331,10 +336,7 @@ def march_count_segments(
     """counts[r * segments + j]: the samples of segment j of ray r (thread r * segments + j)."""
     tid = wp.tid()
     r = tid / segments
-    o = ray_at(rays_o, r)
-    d = ray_at(rays_d, r)
-    lo, hi, cell, inv = grid_frame(aabb, levels)
-    near, far = ray_box(o, d, lo, hi)
+    o, d, lo, cell, inv, near, far = ray_in_grid(rays_o, rays_d, aabb, levels, r)
     k, seg_far = segment_of_ray(near, far, step, tid - r * segments, segments)
     n, k = count_samples(k, 0, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels)
     counts[tid] = n
@@ -360,10 +362,7 @@ def march_write_segments(
     `capacity` are dropped."""
     tid = wp.tid()
     r = tid / segments
-    o = ray_at(rays_o, r)
-    d = ray_at(rays_d, r)
-    lo, hi, cell, inv = grid_frame(aabb, levels)
-    near, far = ray_box(o, d, lo, hi)
+    o, d, lo, cell, inv, near, far = ray_in_grid(rays_o, rays_d, aabb, levels, r)
     k, seg_far = segment_of_ray(near, far, step, tid - r * segments, segments)
     write_samples(k, offsets[tid], capacity, r, o, d, seg_far, lo, cell, inv, step, bits, levels, n_levels,
                   ray_indices, t_start, t_end)
