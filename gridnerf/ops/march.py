@@ -24,27 +24,16 @@ def march(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | N
     segments > 1 (no rounds): `segments` threads a ray, each marching a run of its sample indices
     (kernels/march.py's *_segments): the same results, more threads for the latency-bound march.
     """
-    if segments > 1 and k_from is None and limit <= 0 and not with_resume:
-        return march_segments(rays_o, rays_d, aabb, bitfield, levels, step, capacity, segments)
     dev, dt = rays_o.device, rays_o.dtype
     rays_o = rays_o.contiguous()
-    rays_d = rays_d.to(dt).contiguous()
-    aabb = aabb.to(dt).contiguous()
+    frame = [rays_o, rays_d.to(dt).contiguous(), aabb.to(dt).contiguous(), bitfield.contiguous(), levels,
+             levels.shape[0], warp_scalar(step, dt)]
+    if segments > 1 and k_from is None and limit <= 0 and not with_resume:  # the same samples, bit for bit
+        return count_and_write(march_kernels.march_count_segments, march_kernels.march_write_segments,
+                               frame + [int(segments)], rays_o, capacity, False, segments)
     none = torch.empty(0, dtype=torch.int32, device=dev)  # the kernels' "no rounds": no fill in a training step
-    head = [rays_o, rays_d, aabb, bitfield.contiguous(), levels, levels.shape[0], warp_scalar(step, dt),
-            none if k_from is None else k_from.int().contiguous(), int(limit)]
+    head = frame + [none if k_from is None else k_from.int().contiguous(), int(limit)]
     return count_and_write(march_kernels.march_count, march_kernels.march_write, head, rays_o, capacity, with_resume)
-
-
-def march_segments(rays_o, rays_d, aabb, bitfield, levels, step: float, capacity: int | None, segments: int):
-    """march() without rounds over `segments` threads a ray -> (ray_indices [S], t_start [S], t_end [S],
-    demand []): march()'s results, bit for bit."""
-    dt = rays_o.dtype
-    rays_o = rays_o.contiguous()
-    head = [rays_o, rays_d.to(dt).contiguous(), aabb.to(dt).contiguous(), bitfield.contiguous(), levels,
-            levels.shape[0], warp_scalar(step, dt), int(segments)]
-    return count_and_write(march_kernels.march_count_segments, march_kernels.march_write_segments, head, rays_o,
-                           capacity, False, segments)
 
 
 def count_and_write(count_kernel, write_kernel, head: list, rays_o: torch.Tensor, capacity: int | None,
