@@ -109,6 +109,29 @@ def test_stray_points_near_a_camera_do_not_set_its_near_bound():
     assert far == pytest.approx(expected(z)[1], rel=1e-12)
 
 
+def test_more_stray_points_than_outlier_points_are_left_out_at_either_end():
+    """Four stray points 0.3 in front of view 1 and three 500 away (more than OUTLIER_POINTS: fern images_16
+    through COLMAP once gave a view three strays at 0.8-1.4, and NDC's near plane followed them): the bounds
+    are the scene's own nearest and farthest points, the strays' log depths being far outside the quartiles."""
+    _, images, points, _ = forward_model()
+    f, c = np.array([0.0, 0.0, -1.0]), np.zeros(3)
+    rot = np.stack([np.cross([0.0, -1.0, 0.0], f), np.cross(f, np.cross([0.0, -1.0, 0.0], f)), f])
+    qx, qy, qz, qw = Rotation.from_matrix(rot).as_quat()
+    images[1] = ColmapImage(1, np.array([qw, qx, qy, qz]), -rot @ c, 1, images[1].name)
+    scene = points.xyz[np.repeat(np.arange(len(points)), points.track_lengths)[points.tracks[:, 0] == 1]]
+    z_scene = -scene[:, 2]
+    z_scene = z_scene[z_scene > 0]
+    stray = np.array([[0.01, 0.02, -0.3], [-0.02, 0.01, -0.31], [0.0, 0.01, -0.29], [0.02, 0.0, -0.33],
+                      [1.0, 2.0, -500.0], [-1.0, 0.5, -510.0], [0.5, -2.0, -490.0]])
+    k, m = len(points), len(stray)
+    points = ColmapPoints(np.arange(k + m, dtype=np.int64) + 1, np.concatenate([points.xyz, stray]),
+                          np.zeros((k + m, 3), np.uint8), np.ones(k + m), np.append(points.track_lengths, [1] * m),
+                          np.concatenate([points.tracks, [[1, i] for i in range(m)]]))
+    near, far = view_depth_bounds(images, points)[1]
+    assert near == pytest.approx(z_scene.min(), rel=1e-12) and far == pytest.approx(z_scene.max(), rel=1e-12)
+    assert 1.9 < near < 2.2 and far < 15.0
+
+
 def test_an_image_seeing_few_points_leaves_every_frame_without_bounds(tmp_path):
     cams, images, points, _ = forward_model()
     owner = np.repeat(np.arange(len(points)), points.track_lengths)

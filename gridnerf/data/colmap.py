@@ -1,7 +1,8 @@
 """COLMAP sparse models (numpy): read and write cameras / images / points3D in the binary (.bin) and text
 (.txt) formats of https://colmap.github.io/format.html, and convert a model to a nerfstudio-style
 transforms.json dict. Its frames carry gridnerf's own key "depth_bounds": [near, far], the 0.1 / 99.9
-percentiles of the camera-space depths of the points the image sees (LLFF's imgs2poses), in the units of
+percentiles of the camera-space depths of the points the image sees (LLFF's imgs2poses; stray points left
+out), in the units of
 transform_matrix (COLMAP's: nothing is rescaled), on every frame or on none (see view_depth_bounds).
 
 Conventions: quaternions are COLMAP's (qw, qx, qy, qz) world-to-camera rotations, the camera frame is
@@ -406,16 +407,18 @@ def nerfstudio_intrinsics(cam: ColmapCamera) -> dict:
 
 
 OUTLIER_POINTS = 2  # the nearest and farthest points a view sees that its bounds always leave out
+STRAY_FENCE = 3.0  # a view's point is stray beyond this many interquartile ranges of its log depths (Tukey's far out)
 
 
 def view_depth_bounds(images: dict[int, ColmapImage], points: ColmapPoints, min_points: int = 5) -> dict:
     """{image_id: (near, far)}: np.percentile's (linear) 0.1 / 99.9 percentiles of the positive camera z
     (R(qvec) X + t) of the points whose track holds the image (once each), where at least min_points are
-    and near < far. The percentiles' ranks are kept OUTLIER_POINTS from either end: a model of a few
-    hundred points a view (COLMAP on small photos) has stray points a few units from a camera, which the
-    0.1 percentile would take for the near bound (fern images_16: 6.2 against 17-19 for the other views),
-    and NDC's near plane is the smallest near bound. Vectorised over the track entries; entries naming an
-    absent image are ignored."""
+    and near < far. The percentiles' ranks are kept OUTLIER_POINTS from either end, or as many as the view's
+    stray points if more: those whose log depth lies over STRAY_FENCE interquartile ranges (and a factor of
+    2) outside its quartiles. A model of a few hundred points a view (COLMAP on small photos) has stray
+    points a few units from a camera, which the 0.1 percentile would take for the near bound (fern
+    images_16: 6.2, or 0.9 with three strays, against 17-19 for the other views), and NDC's near plane is the
+    smallest near bound. Vectorised over the track entries; entries naming an absent image are ignored."""
     ids, tracks, m = np.array(sorted(images), np.int64), np.asarray(points.tracks, np.int64).reshape(-1, 2), len(points)
     if not len(ids) or not len(tracks):
         return {}
@@ -434,11 +437,23 @@ def view_depth_bounds(images: dict[int, ColmapImage], points: ColmapPoints, min_
     n = np.bincount(row, minlength=len(ids))
     have = np.flatnonzero(n >= max(min_points, 2 * OUTLIER_POINTS + 1))
     last = n[have] - 1
-    at = np.stack([np.maximum(0.001 * last, OUTLIER_POINTS), np.minimum(0.999 * last, last - OUTLIER_POINTS)])  # [2, K]
-    lo = np.floor(at).astype(np.int64)
     first = (np.cumsum(n) - n)[have]
-    a, b = z[first + lo], z[first + np.minimum(lo + 1, n[have] - 1)]
-    near, far = a + (b - a) * (at - lo)
+
+    def at_ranks(values, at):  # np.percentile's linear interpolation at fractional ranks `at` of each view
+        lo = np.floor(at).astype(np.int64)
+        a, b = values[first + lo], values[first + np.minimum(lo + 1, last)]
+        return a + (b - a) * (at - lo)
+
+    log_z = np.log(z)
+    q1, q3 = at_ranks(log_z, np.stack([0.25 * last, 0.75 * last]))
+    spread = np.maximum(STRAY_FENCE * (q3 - q1), np.log(2.0))
+    fence_lo, fence_hi = np.full(len(ids), -np.inf), np.full(len(ids), np.inf)
+    fence_lo[have], fence_hi[have] = q1 - spread, q3 + spread
+    strays_near = np.bincount(row, weights=log_z < fence_lo[row], minlength=len(ids))[have]
+    strays_far = np.bincount(row, weights=log_z > fence_hi[row], minlength=len(ids))[have]
+    at = np.stack([np.maximum(0.001 * last, np.maximum(OUTLIER_POINTS, strays_near)),
+                   np.minimum(0.999 * last, last - np.maximum(OUTLIER_POINTS, strays_far))])  # [2, K]
+    near, far = at_ranks(z, np.clip(at, 0, last))
     return {int(ids[k]): (float(x), float(y)) for k, x, y in zip(have, near, far) if x < y}
 
 
