@@ -2,8 +2,8 @@
 (.txt) formats of https://colmap.github.io/format.html, and convert a model to a nerfstudio-style
 transforms.json dict. Its frames carry gridnerf's own key "depth_bounds": [near, far], the 0.1 / 99.9
 percentiles of the camera-space depths of the points the image sees (LLFF's imgs2poses; stray points left
-out), in the units of
-transform_matrix (COLMAP's: nothing is rescaled), on every frame or on none (see view_depth_bounds).
+out), in the units of transform_matrix (COLMAP's: nothing is rescaled), on every frame or on none (see
+view_depth_bounds).
 
 Conventions: quaternions are COLMAP's (qw, qx, qy, qz) world-to-camera rotations, the camera frame is
 OpenCV's (x right, y down, looking down +z) and pixel centres sit at +0.5, as in gridnerf.rays. Only the
