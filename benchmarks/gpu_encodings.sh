@@ -4,7 +4,7 @@
 # PARTS (default "tests dense multires"):
 #   tests     the cuda kernel tests but the fused MLP's, the hash grid's and the distortion's included (a fresh
 #             machine compiles every kernel: 320 tests ran in ~250 s on an H100 on 2026-12-25); pytest -v, so
-#             a log cut by the limit still names each test's outcome
+#             a log cut by the limit still names each test's outcome; TEST_FILES replaces the list of files
 #   mlptests  the fused tile MLP's cuda tests (test_mlp.py, 27 of them): on 2026-12-25 (H100) the first did not
 #             finish in ~200 s, twice (likely the cuBLASDx LTO compile of each tile_matmul shape: ~12 s a
 #             GEMM cold in Warp's issues 507 and 809; a hang is not ruled out); give it a call of its own,
@@ -53,10 +53,12 @@ echo "commit $GRIDNERF_COMMIT" | tee -a "$OUT/card.txt"
 for part in $PARTS; do
   case "$part" in
     tests)
-      timeout "$PART_S" python3 -P -m pytest -v -rf -k cuda -p no:cacheprovider tests/test_kernels.py tests/test_render.py \
-        tests/test_march.py tests/test_occupancy.py tests/test_visibility.py tests/test_encoding.py \
-        tests/test_hashgrid.py tests/test_hashgrid_half.py tests/test_distortion.py tests/test_occupancy_rule.py tests/test_step_graph.py \
-        tests/test_grid_adam.py tests/test_fit_box.py 2>&1 | tee "$OUT/tests_cuda.log" | grep -E "FAILED|ERROR|passed|failed" | tail -8
+      files=${TEST_FILES:-tests/test_kernels.py tests/test_render.py tests/test_march.py tests/test_occupancy.py
+        tests/test_visibility.py tests/test_encoding.py tests/test_hashgrid.py tests/test_hashgrid_half.py
+        tests/test_distortion.py tests/test_occupancy_rule.py tests/test_step_graph.py tests/test_grid_adam.py
+        tests/test_fit_box.py}
+      # shellcheck disable=SC2086  # the file list splits on whitespace
+      timeout "$PART_S" python3 -P -m pytest -v -rf -k cuda -p no:cacheprovider $files 2>&1 | tee "$OUT/tests_cuda.log" | grep -E "FAILED|ERROR|passed|failed" | tail -8
       ;;
     mlptests)
       timeout "$PART_S" python3 -P -m pytest -v -rf -k cuda -p no:cacheprovider tests/test_mlp.py 2>&1 \
