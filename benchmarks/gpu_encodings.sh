@@ -9,12 +9,12 @@
 #             finish in ~200 s, twice (likely the cuBLASDx LTO compile of each tile_matmul shape: ~12 s a
 #             GEMM cold in Warp's issues 507 and 809; a hang is not ruled out); give it a call of its own,
 #             PART_S=500
-#   dense     gridnerf bench, preset lego (dense 256^3 x 16 grid)
-#   tune      benchmarks/sweep.py on lego_multires: TUNE_VARIANTS (NAME:K=V;K=V ...), a step profile of the
+#   dense     gridnerf bench, preset lego_dense (dense 256^3 x 16 grid)
+#   tune      benchmarks/sweep.py on lego (the hash grid): TUNE_VARIANTS (NAME:K=V;K=V ...), a step profile of the
 #             first (TUNE_PROFILE steps, default 20), SWEEP budgets TUNE_BUDGETS (default 10,20,60) on
 #             TUNE_VIEWS test views (default 25); the winner's overrides go to /tmp/best_multires.txt
 #   quality   gridnerf bench, preset lego_quality (the hash grid's 180 s schedule): give it BUDGETS=10,20,60,180
-#   multires  gridnerf bench, preset lego_multires (hash grid), MULTIRES_SETS adds --set overrides
+#   multires  gridnerf bench, preset lego (hash grid; lego_multires before 2026-12-25), MULTIRES_SETS adds --set overrides
 #             (MULTIRES_SETS=best: the tune part's winner)
 #   hashgrid  the hash grid's forward and backward, with and without a padded sample buffer, and the backward
 #             with 1-16 consecutive points a thread (hashgrid_bench.py --runs), on spread and packed samples
@@ -69,7 +69,7 @@ for part in $PARTS; do
       set -f  # no globbing of list values such as field.upsample_steps=[1350,2700]
       for v in ${TUNE_VARIANTS:-base:}; do variants+=(--variant "$v"); done
       set +f
-      timeout "$PART_S" python3 -P benchmarks/sweep.py --data /tmp/lego_400 --config lego_multires \
+      timeout "$PART_S" python3 -P benchmarks/sweep.py --data /tmp/lego_400 --config lego \
         --budgets "${TUNE_BUDGETS:-10,20,60}" --eval-views "${TUNE_VIEWS:-25}" --profile "${TUNE_PROFILE:-20}" \
         "${variants[@]}" --out "$OUT/tune.json" 2>&1 | tee "$OUT/tune.log" | grep -v Warning | grep "^\[" | cut -c1-300
       python3 -P benchmarks/sweep.py --best "$OUT/tune.json" | sed 's/--set //g' > /tmp/best_multires.txt || true
@@ -85,10 +85,10 @@ for part in $PARTS; do
       timeout "$PART_S" python3 -P benchmarks/mlp_bench.py --out "$OUT/mlp_bench.json" 2>&1 | tee "$OUT/mlp_bench.log" | tail -14
       ;;
     dense|multires|quality)
-      preset=lego; sets=()
+      preset=lego_dense; sets=()
       if [ "$part" = quality ]; then preset=lego_quality; fi
       if [ "$part" = multires ]; then
-        preset=lego_multires
+        preset=lego
         msets=${MULTIRES_SETS:-}
         if [ "$msets" = best ]; then msets=$(cat /tmp/best_multires.txt 2>/dev/null || true); fi
         set -f; for s in $msets; do sets+=(--set "$s"); done; set +f
@@ -124,7 +124,7 @@ PY
         --eval-views 0 "${variants[@]}" --out "$OUT/fernsweep.json" 2>&1 | tee "$OUT/fernsweep.log" | grep "^\[" | cut -c1-300
       ;;
     methods)
-      # the no-skip run as [B1] in BENCHMARKS.md, grid-multires as configs/lego_multires.toml (each method's
+      # the no-skip run as [B1] in BENCHMARKS.md, grid-multires as configs/lego.toml (each method's
       # options only when METHODS names it: bench refuses options of a method it does not run)
       methods=${METHODS:-nerf,grid-dense,grid,grid-multires}
       margs=()
@@ -137,7 +137,7 @@ PY
         for kv in occupancy.max_samples=524288 occupancy.march_segments=16 train.steps=12000 train.batch_rays=8192 \
                   train.lr_grid=0.01 train.lr_mlp=0.01; do margs+=(--method-set "grid-multires:$kv"); done ;;
       esac
-      timeout "$PART_S" python3 -P -m gridnerf bench --data /tmp/lego_400 --config lego --device cuda \
+      timeout "$PART_S" python3 -P -m gridnerf bench --data /tmp/lego_400 --config lego_dense --device cuda \
         --methods "$methods" --budgets "${METHOD_BUDGETS:-10,30,60}" \
         --eval-views "${METHOD_VIEWS:-25}" --render-views 5 --repeats 1 "${margs[@]}" \
         --out "$OUT/${METHOD_OUT:-methods}" 2>&1 | tee "$OUT/${METHOD_OUT:-methods}.log" | grep -v Warning | cut -c1-240 | tail -12

@@ -13,7 +13,7 @@
 #                                                                      views: issue 19's proof command (~6)
 #   4     .gpu/commit.txt                                              lego_quality at 10/20/60/180 s (~4)
 #   5     .gpu/peer .gpu/commit.txt                                    torch-ngp built and run beside, 10/20/60/180 s (~8)
-#   6     .gpu/commit.txt                                              the occupancy warm-up sweep on lego_multires (~3)
+#   6     .gpu/commit.txt                                              the occupancy warm-up sweep on lego (hash grid) (~3)
 #
 #   bash benchmarks/gpu_issue19.sh N     (on the device, in the repository root; results under $OUT)
 # Name kind nvidia-h100-x1 to compare with the H100 rows of BENCHMARKS.md.

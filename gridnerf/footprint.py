@@ -2,7 +2,7 @@
 memory, from the sizes in the config (for `train --device cpu` with a preset sized for a GPU).
 
 The rates are measured on this project's CPU machines (a shared 2-core Xeon): the training step runs
-~70-160 k samples a second a thread (lego at 256^3, 2^21 samples a step: 28 s a step on one thread,
+~70-160 k samples a second a thread (lego_dense, then `lego`, at 256^3, 2^21 samples a step: 28 s a step on one thread,
 9.8 GB peak; lego_cpu: 0.4 s, 1.3 GB); a training sample holds ~2 KB of activations and gradients, a
 rendering sample ~0.6-0.9 KB, a grid element 16 bytes (value, gradient, two Adam moments).
 """

@@ -24,7 +24,8 @@ def write(path: Path, text: str) -> Path:
 
 # --------------------------------------------------------------------------- presets
 
-@pytest.mark.parametrize("name", ["default", "tiny", "lego", "demo", "lego_multires", "lego_quality"])
+@pytest.mark.parametrize("name", ["default", "tiny", "lego", "lego_dense", "lego_cpu", "demo", "lego_multires",
+                                  "lego_quality"])
 def test_shipped_presets_load(name):
     extra = {"scene": {"source": "spheres"}} if name.startswith("lego") else None
     cfg = resolve_config(name, extra=extra)
@@ -34,9 +35,20 @@ def test_shipped_presets_load(name):
 
 def test_lego_quality_is_the_hash_grid_on_a_longer_schedule():
     src = {"scene": {"source": "spheres"}}
-    fast, quality = resolve_config("lego_multires", extra=src), resolve_config("lego_quality", extra=src)
+    fast, quality = resolve_config("lego", extra=src), resolve_config("lego_quality", extra=src)
     assert quality.field == fast.field and quality.field.encoding == "multires"
     assert quality.train.steps > 2 * fast.train.steps
+
+
+def test_lego_presets_encodings():
+    """lego is the hash grid (lego_multires its former name, the same settings); lego_dense and the CPU's
+    lego_cpu keep the dense grid, with lego's render and occupancy settings."""
+    src = {"scene": {"source": "spheres"}}
+    lego, alias = resolve_config("lego", extra=src), resolve_config("lego_multires", extra=src)
+    dense, cpu = resolve_config("lego_dense", extra=src), resolve_config("lego_cpu", extra=src)
+    assert lego == alias and lego.field.encoding == "multires"
+    assert dense.field.encoding == "dense" and cpu.field.encoding == "dense"
+    assert lego.render.mlp_dtype == dense.render.mlp_dtype and lego.train.cuda_graph and dense.train.cuda_graph
 
 
 def test_lego_needs_data():

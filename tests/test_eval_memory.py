@@ -125,18 +125,20 @@ def test_evaluating_a_400x400_view_stays_within_the_chunk_bound():
 # --------------------------------------------------------------------------- what a config costs on a CPU
 
 def test_footprint_of_the_presets():
-    """The GPU preset (lego) on one CPU thread: ~28 s a step and ~9.8 GB measured (module docstring); the
-    estimate is within 2x. lego_cpu, default, demo and tiny get no warning; lego does."""
+    """The dense GPU preset (lego_dense, `lego` when measured) on one CPU thread: ~28 s a step and ~9.8 GB
+    measured (module docstring); the estimate is within 2x. lego_cpu, default, demo and tiny get no warning;
+    lego_dense and lego (the hash grid) do."""
     from gridnerf.configfile import resolve_config
     from gridnerf.footprint import cpu_warning, estimate
 
     src = {"scene": {"source": "/tmp"}}
-    lego = resolve_config("lego", [], src)
-    fp = estimate(lego, threads=1)
+    dense = resolve_config("lego_dense", [], src)
+    fp = estimate(dense, threads=1)
     assert 14 < fp.seconds_per_step < 56 and 5 < fp.memory_bytes / 2 ** 30 < 20
-    line = cpu_warning(lego, 2, "lego", memory=16 * 2 ** 30)
-    assert "sized for a GPU" in line and "s a step" in line and "GB of memory" in line and "lego_cpu" in line
-    assert "this machine has 16 GB" in line
+    for name in ("lego_dense", "lego"):
+        line = cpu_warning(resolve_config(name, [], src), 2, name, memory=16 * 2 ** 30)
+        assert "sized for a GPU" in line and "s a step" in line and "GB of memory" in line and "lego_cpu" in line
+        assert "this machine has 16 GB" in line
     for name in ("lego_cpu", "default", "demo", "tiny"):
         cfg = resolve_config(name, [], src if name.startswith("lego") else None)
         assert cpu_warning(cfg, 2, name, memory=16 * 2 ** 30) is None, name
