@@ -12,7 +12,8 @@
 #   3     .gpu/lego_c .gpu/commit.txt                                  both encodings, 10/20/60/180 s on all 200 test
 #                                                                      views: issue 19's proof command (~6)
 #   4     .gpu/commit.txt                                              lego_quality at 10/20/60/180 s (~4)
-#   5     .gpu/peer .gpu/commit.txt                                    torch-ngp built and run beside, 10/20/60/180 s (~8)
+#   5     .gpu/peer .gpu/commit.txt                                    torch-ngp mended (peer_patch.sh), built (150 s on
+#                                                                      an H200) and run beside, 10/20/60/180 s (~8)
 #   6     .gpu/commit.txt                                              the occupancy warm-up sweep on lego (hash grid) (~3)
 #
 #   bash benchmarks/gpu_issue19.sh N     (on the device, in the repository root; results under $OUT)
@@ -29,7 +30,8 @@ case "$call" in
        PARTS=tests PART_S=200 bash benchmarks/gpu_encodings.sh ;;
   3) PARTS="multires dense" BUDGETS=10,20,60,180 REPEATS=1 PART_S=270 bash benchmarks/gpu_encodings.sh ;;
   4) PARTS=quality BUDGETS=10,20,60,180 REPEATS=1 PART_S=270 bash benchmarks/gpu_encodings.sh ;;
-  5) PARTS=peerbuild PART_S=280 bash benchmarks/gpu_encodings.sh
+  5) bash benchmarks/peer_patch.sh .gpu/peer
+     PARTS=peerbuild PART_S=280 bash benchmarks/gpu_encodings.sh
      PARTS=peer BUDGETS=10,20,60,180 PART_S=300 bash benchmarks/gpu_encodings.sh ;;
   6) PARTS=tune TUNE_VARIANTS="base: w64:occupancy.warmup_steps=64 w128:occupancy.warmup_steps=128" \
        TUNE_BUDGETS=10,20 TUNE_VIEWS=200 TUNE_PROFILE=0 PART_S=260 bash benchmarks/gpu_encodings.sh ;;
