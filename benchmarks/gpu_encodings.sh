@@ -143,11 +143,12 @@ PY
         --out "$OUT/${METHOD_OUT:-methods}" 2>&1 | tee "$OUT/${METHOD_OUT:-methods}.log" | grep -v Warning | cut -c1-240 | tail -12
       ;;
     peerbuild)
-      timeout "$PART_S" bash .gpu/peer/run_peer.sh /tmp/lego_400 build "" 2>&1 | tee "$OUT/peer_build.log" | tail -4
+      # torch-ngp builds its extensions by importing them from its source folder: not with PYTHONSAFEPATH
+      timeout "$PART_S" env -u PYTHONSAFEPATH -u PYTHONPATH bash .gpu/peer/run_peer.sh /tmp/lego_400 build "" 2>&1 | tee "$OUT/peer_build.log" | tail -4
       ;;
     peer)
       PEER_EVAL_AT_SECONDS=${BUDGETS} PEER_MAX_TRAIN_SECONDS=$(( ${BUDGETS##*,} + 10 )) \
-        timeout "$PART_S" bash .gpu/peer/run_peer.sh /tmp/lego_400 lego400 30000 2>&1 | tee "$OUT/peer.log" | tail -4
+        timeout "$PART_S" env -u PYTHONSAFEPATH -u PYTHONPATH bash .gpu/peer/run_peer.sh /tmp/lego_400 lego400 30000 2>&1 | tee "$OUT/peer.log" | tail -4
       ;;
   esac
 done
