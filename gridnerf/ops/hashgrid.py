@@ -34,9 +34,10 @@ class _HashgridEncode(torch.autograd.Function):
 
 
 # Consecutive points a backward thread sums before scattering (1: a thread a point), by device type, as
-# measured: 8 is ~1.6x faster than 1 on the CPU (benchmarks/hashgrid_bench.py, 2026-12-25); on CUDA 1 stays
-# until that bench has timed the runs on a GPU (BENCHMARKS.md, "Not measured yet").
-BACKWARD_RUN = {"cpu": 8, "cuda": 1}
+# measured by benchmarks/hashgrid_bench.py on 196 k samples of 8192 rays (2026-12-25): 8 against 1 is 1.6x
+# faster on the CPU, and on an H200 1.85x on samples packed as the march leaves them (0.53 against 0.98 ms)
+# and 1.09x on spread ones (0.79 against 0.86); 16 is slower than 8 on both.
+BACKWARD_RUN = {"cpu": 8, "cuda": 8}
 
 
 def hashgrid_table_grad(grad_out: torch.Tensor, points: torch.Tensor, levels: torch.Tensor, table_size: int,
