@@ -41,7 +41,8 @@ class FieldConfig:
     hidden: int = 64                 # width of the decoder MLPs' hidden layer
     geo_feat_dim: int = 15           # geometry features the density MLP hands to the colour MLP
     sh_degree: int = 3               # spherical-harmonics degree of the view direction's encoding (0..3)
-    density_shift: float = -4.0      # added before the density's softplus: a new field is near empty
+    density_shift: float = -4.0      # added to the raw density before its activation: a new field is near empty
+    density_activation: str = "softplus"  # softplus | exp (Instant-NGP's: exp, its argument clamped at 15)
     init_scale: float = 0.1          # latent grid values start uniform in +-this
     fit_box: bool = False            # move the grid onto the occupancy grid's tightened box (occupancy.tighten_box)
     # encoding: "dense" = the latent voxel grid above (resolution, feat_dim, init_scale); "multires" = an

@@ -54,6 +54,7 @@ RULES: dict[str, tuple] = {
     "field.sh_degree": (lambda v: 0 <= v <= 3, "in 0..3"),
     "field.init_scale": (_gt0, "> 0"),
     "field.encoding": (lambda v: v in ("dense", "multires"), "'dense' or 'multires'"),
+    "field.density_activation": (lambda v: v in ("softplus", "exp"), "'softplus' or 'exp'"),
     "field.levels": (lambda v: 1 <= v <= 64, "in 1..64"),
     "field.features_per_level": (lambda v: 1 <= v <= 64, "in 1..64"),
     "field.log2_table_size": (lambda v: 3 <= v <= 26, "in 3..26 (8 .. 2^26 rows a level)"),

@@ -13,6 +13,37 @@ from .ops import sh_dim, sh_encode
 from .types import as_resolution
 
 
+# exp's argument is clamped here (e^15 ~ 3.3e6: opaque within any step) so that neither a value nor a
+# gradient overflows; the gradient stays exp's own below the clamp.
+EXP_CLAMP = 15.0
+
+
+class _TruncExp(torch.autograd.Function):
+    """exp(min(x, EXP_CLAMP)) with the gradient exp(min(x, EXP_CLAMP)) everywhere: a raw density far above
+    the clamp still gets a gradient back down (Instant-NGP's truncated exponential)."""
+
+    @staticmethod
+    def forward(ctx, x):
+        y = torch.exp(torch.clamp(x, max=EXP_CLAMP))
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):
+        (y,) = ctx.saved_tensors
+        return grad * y
+
+
+DENSITY_ACTIVATIONS = ("softplus", "exp")
+
+
+def density_activation(raw: torch.Tensor, kind: str) -> torch.Tensor:
+    """Raw density [N] (density_shift added) -> sigma [N] >= 0: "softplus", or "exp" (truncated)."""
+    if kind == "exp":
+        return _TruncExp.apply(raw)
+    return F.softplus(raw)
+
+
 def decoder_nets(feat_dim: int, hidden: int, geo_feat_dim: int, sh_degree: int):
     """The decoder MLPs (built in this order): density_net features [N, feat_dim] -> [N, 1 + geo_feat_dim]
     (raw density, geometry features), color_net [geometry, SH(d)] -> raw rgb [N, 3]."""
@@ -23,8 +54,8 @@ def decoder_nets(feat_dim: int, hidden: int, geo_feat_dim: int, sh_degree: int):
 
 
 class VoxelField(nn.Module):
-    """Latent grid [X, Y, Z, F] over `aabb`, decoded into density (softplus with a shift, stable for
-    any input) and view-dependent colour (MLP on geometry features + spherical harmonics of d).
+    """Latent grid [X, Y, Z, F] over `aabb`, decoded into density (softplus or truncated exp of the raw
+    density plus a shift: density_act) and view-dependent colour (MLP on geometry features + spherical harmonics of d).
 
     query(x [N,3], d [N,3]) -> (sigma [N], rgb [N,3]); density(x) -> sigma [N]. query is decode then
     color: decode(x) -> (sigma [N], geometry features [N, geo_feat_dim]), color(geo, d) -> rgb [N, 3], so a
@@ -35,7 +66,7 @@ class VoxelField(nn.Module):
 
     def __init__(self, aabb: torch.Tensor, resolution=128, feat_dim: int = 16, hidden: int = 64,
                  geo_feat_dim: int = 15, sh_degree: int = 3, density_shift: float = -4.0,
-                 init_scale: float = 0.1):
+                 init_scale: float = 0.1, density_act: str = "softplus"):
         super().__init__()
         self.register_buffer("aabb", aabb.detach().clone().float())
         # [1] bool: the grid was fitted to a box inside the scene's (fit_box), so density is 0 outside it
@@ -44,6 +75,7 @@ class VoxelField(nn.Module):
         self._extent = None  # host box extents [3] of a fitted grid, for shape_for()
         self.sh_degree = sh_degree
         self.density_shift = density_shift
+        self.density_act = density_act
         res = as_resolution(resolution)
         self.grid = nn.Parameter(torch.empty(*res, feat_dim).uniform_(-init_scale, init_scale))
         self._set_voxel_scale()
@@ -111,7 +143,7 @@ class VoxelField(nn.Module):
         h = self.run_mlp(self.density_net, feats)
         # density in float32 (float64 kept) when the MLP ran at lower precision under autocast
         h0 = h[:, 0] if h.dtype == torch.float64 else h[:, 0].float()
-        sigma = F.softplus(h0 + self.density_shift)
+        sigma = density_activation(h0 + self.density_shift, self.density_act)
         if self.fitted:  # the grid covers only the occupied box (fit_box): nothing lies outside it
             inside = ((x >= self.aabb[0].to(x)) & (x <= self.aabb[1].to(x))).all(-1)
             sigma = torch.where(inside, sigma, torch.zeros_like(sigma))

@@ -26,7 +26,7 @@ class MultiresField(VoxelField):
     def __init__(self, aabb: torch.Tensor, resolution=128, levels: int = 16, features_per_level: int = 2,
                  log2_table_size: int = 19, base_resolution: int = 16, max_resolution: int = 2048,
                  hidden: int = 64, geo_feat_dim: int = 15, sh_degree: int = 3, density_shift: float = -4.0,
-                 init_scale: float = 1e-4, table_dtype: str = "float32"):
+                 init_scale: float = 1e-4, table_dtype: str = "float32", density_act: str = "softplus"):
         nn.Module.__init__(self)  # not VoxelField.__init__: that builds a dense grid
         self.register_buffer("aabb", aabb.detach().clone().float())
         self.register_buffer("_fitted", torch.zeros(1, dtype=torch.bool))
@@ -34,6 +34,7 @@ class MultiresField(VoxelField):
         self._extent = None
         self.sh_degree = sh_degree
         self.density_shift = density_shift
+        self.density_act = density_act
         self.table_size = 1 << log2_table_size
         self.table_read_dtype = None if table_dtype == "float32" else getattr(torch, table_dtype)
         self.layout = ops.hashgrid_layout(levels, base_resolution, max_resolution, self.table_size)
@@ -92,9 +93,9 @@ def field_from_config(fc: FieldConfig, aabb: torch.Tensor, resolution=None) -> V
     if fc.encoding == "multires":
         field = MultiresField(aabb, resolution, fc.levels, fc.features_per_level, fc.log2_table_size,
                               fc.base_resolution, fc.max_resolution, fc.hidden, fc.geo_feat_dim, fc.sh_degree,
-                              fc.density_shift, fc.multires_init_scale, fc.table_dtype)
+                              fc.density_shift, fc.multires_init_scale, fc.table_dtype, fc.density_activation)
     else:
         field = VoxelField(aabb, resolution, fc.feat_dim, fc.hidden, fc.geo_feat_dim, fc.sh_degree,
-                           fc.density_shift, fc.init_scale)
+                           fc.density_shift, fc.init_scale, fc.density_activation)
     field.set_fused_mlp(fc.fused_mlp)
     return field
