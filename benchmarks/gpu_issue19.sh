@@ -11,9 +11,9 @@
 #   3     .gpu/lego_c .gpu/commit.txt                                  `lego` (hash grid) at 10/20/60 s, 3 seeds, all 200
 #                                                                      test views: issue 19's median (~5)
 #   4     .gpu/peer .gpu/commit.txt                                    torch-ngp at 10/20/60/180 s beside it (~6)
-#   5     .gpu/commit.txt                                              what holds the ~33 dB ceiling: the training step as
-#                                                                      fine as the evaluation's, a 128-wide decoder; and
-#                                                                      the step profile (~5)
+#   5     .gpu/commit.txt                                              what holds the ~33 dB ceiling: Instant-NGP's exp
+#                                                                      density, the training step as fine as the
+#                                                                      evaluation's, a 128-wide decoder; the step profile (~7)
 #   6     .gpu/commit.txt                                              peak memory with 2^22-sample evaluation chunks; the
 #                                                                      float16 table (~3)
 # Calls 2-6 measure the tree of .gpu/commit.txt (the hash grid backward in runs of 8 on CUDA since b0d07ef).
@@ -34,8 +34,8 @@ case "$call" in
   3) PARTS=multires BUDGETS=10,20,60 REPEATS=3 PART_S=420 bash benchmarks/gpu_encodings.sh ;;
   4) bash benchmarks/peer_patch.sh .gpu/peer
      PARTS=peer BUDGETS=10,20,60,180 PART_S=400 bash benchmarks/gpu_encodings.sh ;;
-  5) PARTS=tune TUNE_VARIANTS="base: fine:render.train_step_divisions=1024 wide:field.hidden=128" \
-       TUNE_BUDGETS=20,60 TUNE_VIEWS=200 TUNE_PROFILE=20 PART_S=420 bash benchmarks/gpu_encodings.sh ;;
+  5) PARTS=tune TUNE_VARIANTS="base: exp:field.density_activation=exp fine:render.train_step_divisions=1024 \
+       wide:field.hidden=128" TUNE_BUDGETS=20,60 TUNE_VIEWS=200 TUNE_PROFILE=20 PART_S=500 bash benchmarks/gpu_encodings.sh ;;
   6) PARTS=tune TUNE_VARIANTS="base: mem:render.chunk_samples=4194304 half:field.table_dtype=float16" \
        TUNE_BUDGETS=20 TUNE_VIEWS=200 TUNE_PROFILE=0 PART_S=260 bash benchmarks/gpu_encodings.sh ;;
   *) echo "gpu_issue19.sh: call 1-6, not $call" >&2; exit 2 ;;
