@@ -34,9 +34,6 @@ class _TruncExp(torch.autograd.Function):
         return grad * y
 
 
-DENSITY_ACTIVATIONS = ("softplus", "exp")
-
-
 def density_activation(raw: torch.Tensor, kind: str) -> torch.Tensor:
     """Raw density [N] (density_shift added) -> sigma [N] >= 0: "softplus", or "exp" (truncated)."""
     if kind == "exp":
