@@ -15,7 +15,8 @@
 #             TUNE_VIEWS test views (default 25); the winner's overrides go to /tmp/best_multires.txt
 #   quality   gridnerf bench, preset lego_quality (the hash grid's 180 s schedule): give it BUDGETS=10,20,60,180
 #   multires  gridnerf bench, preset lego (hash grid; lego_multires before 2026-12-25), MULTIRES_SETS adds --set overrides
-#             (MULTIRES_SETS=best: the tune part's winner)
+#             (MULTIRES_SETS=best: the tune part's winner); BENCH_ARGS adds arguments to the dense, multires and
+#             quality benches (e.g. "--render-dense --dense-views 8": the dense reference render beside)
 #   hashgrid  the hash grid's forward and backward, with and without a padded sample buffer, and the backward
 #             with 1-16 consecutive points a thread (hashgrid_bench.py --runs), on spread and packed samples
 #   mlp       the fused tile MLP against cuBLAS (benchmarks/mlp_bench.py); on 2026-12-25 (H200) it printed
@@ -95,7 +96,7 @@ for part in $PARTS; do
       fi
       timeout "$PART_S" python3 -P -m gridnerf bench --data /tmp/lego_400 --config "$preset" --device cuda \
         --budgets "$BUDGETS" --eval-views "$EVAL_VIEWS" --render-views "$RENDER_VIEWS" --repeats "${REPEATS:-3}" \
-        "${sets[@]}" --out "$OUT/$part" 2>&1 | tee "$OUT/bench_$part.log" | tail -4
+        "${sets[@]}" ${BENCH_ARGS:-} --out "$OUT/$part" 2>&1 | tee "$OUT/bench_$part.log" | tail -4
       python3 - "$OUT/$part/bench.json" <<'PY' || true
 import json, sys
 b = json.load(open(sys.argv[1]))

@@ -8,8 +8,9 @@
 #   1     .gpu/warp.part1 .gpu/lego_a                                  stage1: warp's first half, lego's train set (~0.5)
 #   2     .gpu/warp.part2 .gpu/install-warp.sh .gpu/lego_b .gpu/pylib  install; torch-ngp mended (peer_patch.sh) and
 #         .gpu/peer .gpu/commit.txt                                    its extensions built (151 s) (~4)
-#   3     .gpu/lego_c .gpu/commit.txt                                  `lego` (hash grid) at 10/20/60 s, 3 seeds, all 200
-#                                                                      test views: issue 19's median (~5)
+#   3     .gpu/lego_c .gpu/commit.txt                                  `lego` (hash grid) at 10/20/60 s, seeds 0-2, all 200
+#                                                                      test views: issue 19's median; seed 0 also renders
+#                                                                      8 views with the dense reference (~6)
 #   4     .gpu/peer .gpu/commit.txt                                    torch-ngp at 10/20/60/180 s beside it (~6)
 #   5     .gpu/commit.txt                                              what holds the ~33 dB ceiling: Instant-NGP's exp
 #                                                                      density, the training step as fine as the
@@ -31,7 +32,10 @@ case "$call" in
   2) bash benchmarks/gpu_session.sh stage2 2>&1 | tail -3
      bash benchmarks/peer_patch.sh .gpu/peer
      PARTS=peerbuild PART_S=280 bash benchmarks/gpu_encodings.sh ;;
-  3) PARTS=multires BUDGETS=10,20,60 REPEATS=3 PART_S=420 bash benchmarks/gpu_encodings.sh ;;
+  3) for seed in 0 1 2; do  # bench's --repeats times render passes; seeds are separate runs
+       BENCH_ARGS=$([ $seed = 0 ] && echo "--render-dense --dense-views 8") OUT=$OUT/seed$seed \
+         MULTIRES_SETS="train.seed=$seed" PARTS=multires BUDGETS=10,20,60 REPEATS=1 PART_S=170 bash benchmarks/gpu_encodings.sh
+     done ;;
   4) bash benchmarks/peer_patch.sh .gpu/peer
      PARTS=peer BUDGETS=10,20,60,180 PART_S=400 bash benchmarks/gpu_encodings.sh ;;
   5) PARTS=tune TUNE_VARIANTS="base: exp:field.density_activation=exp fine:render.train_step_divisions=1024 \
