@@ -182,9 +182,13 @@ def test_without_colmap_one_line_says_how_to_install(tmp_path, fake, monkeypatch
 @pytest.mark.slow
 def test_fern_poses_and_a_short_training(tmp_path):
     """colmap on fern's 20 images_16 photos (252x189, exhaustive matching, OPENCV, 2 threads; 10-23 s): all 20
-    register; after a similarity (Umeyama) the camera centres match poses_bounds.npy's to 0.94-1.02 % RMS of
-    the diagonal of their bounding box (10.76; asserted 2 %) and the orientations to 2.7-3.1 degrees (asserted
-    5; poses_bounds.npy came from the full-size photos); 100 CPU steps of the llff preset cut down as in
+    register; after a similarity (Umeyama) the camera centres match poses_bounds.npy's to 0.9-1.2 % RMS of
+    the diagonal of their bounding box (10.76) in 27 of 28 runs and 2.3 % in one (asserted 3 %: COLMAP's
+    self-calibrated focal length of this forward-facing capture varies run to run, 193-216 px, and moves the
+    centres); the orientations relative to each other (every pair's R_i^T R_j) agree to 0.6-1.6 degrees
+    (asserted 3), and through the centres' rotation to 1.8-4.9 degrees (asserted 10: that rotation is poorly
+    determined by near-planar centres; poses_bounds.npy came from the full-size photos); 100 CPU steps of
+    the llff preset cut down as in
     test_captures' fern run, in NDC on the imported depth_bounds, reach 17.6-17.7 dB on the 3 held-out views
     (asserted 16; a linear box gets 19.8-19.9 this early; on fern's own poses NDC is ahead by 300 steps)."""
     if shutil.which("colmap") is None:
@@ -210,6 +214,9 @@ def test_fern_poses_and_a_short_training(tmp_path):
     rms = float(np.sqrt((res ** 2).mean()))
     turn = Rotation.from_matrix(np.einsum("ij,njk->nik", rot, c2w[:, :3, :3]) @ llff[:, :3, :3].transpose(0, 2, 1))
     degrees = float(np.degrees(turn.magnitude()).max())
+    relative = np.einsum("nmij,nmkj->nmik", np.einsum("nji,mjk->nmik", c2w[:, :3, :3], c2w[:, :3, :3]),
+                         np.einsum("nji,mjk->nmik", llff[:, :3, :3], llff[:, :3, :3]))
+    relative_degrees = float(np.degrees(Rotation.from_matrix(relative.reshape(-1, 3, 3)).magnitude()).max())
 
     train_start = time.perf_counter()
     short = ["scene.downscale=1", "train.steps=100", "train.batch_rays=1024", "field.resolution=48",
@@ -220,9 +227,9 @@ def test_fern_poses_and_a_short_training(tmp_path):
     assert rc == 0, err
     psnr = json.loads((tmp_path / "run/metrics.json").read_text())["psnr"]
     print(f"fern images_16 through colmap: {len(index)}/20 registered in {colmap_seconds:.0f} s; centres RMS "
-          f"{rms:.4f} = {100 * rms / extent:.2f} % of the extent {extent:.2f}, orientations within {degrees:.2f} deg; "
-          f"100 steps: {psnr:.2f} dB in {time.perf_counter() - train_start:.0f} s")
-    assert rms <= 0.02 * extent and degrees < 5.0
+          f"{rms:.4f} = {100 * rms / extent:.2f} % of the extent {extent:.2f}, orientations within {degrees:.2f} deg "
+          f"({relative_degrees:.2f} relative); 100 steps: {psnr:.2f} dB in {time.perf_counter() - train_start:.0f} s")
+    assert rms <= 0.03 * extent and relative_degrees < 3.0 and degrees < 10.0
     # in NDC (the llff preset) on the imported depth_bounds: 17.7 dB on 2026-12-25 (17.4 from fern's own
     # poses_bounds.npy with these settings; 13.5 when one stray point set the near plane)
     assert 'space = "ndc"' in (tmp_path / "run/config.toml").read_text()
