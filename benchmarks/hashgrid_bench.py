@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     grad_out = torch.rand(n, 32, device=device) * 2 - 1
     result = {"device": torch.cuda.get_device_name() if device.type == "cuda" else "cpu", "samples": n,
               "table_rows": rows, "levels": len(lv), "spacing": args.spacing,
-              "default_run": ops.hashgrid.BACKWARD_RUN.get(device.type, 1)}
+              "default_run": ops.hashgrid.BACKWARD_RUN}
     result["forward_ms"] = median_ms(lambda: ops.hashgrid_encode(table, points, levels, table_size), args.repeats,
                                      device)
     result["backward_ms"] = median_ms(

@@ -33,20 +33,19 @@ class _HashgridEncode(torch.autograd.Function):
         return grad.to(ctx.table_dtype), None, None, None, None
 
 
-# Consecutive points a backward thread sums before scattering (1: a thread a point), by device type, as
+# Consecutive points a backward thread sums before scattering (1: a thread a point), on every device, as
 # measured by benchmarks/hashgrid_bench.py on 196 k samples of 8192 rays (2026-12-25): 8 against 1 is 1.6x
 # faster on the CPU, and on an H200 1.85x on samples packed as the march leaves them (0.53 against 0.98 ms)
 # and 1.09x on spread ones (0.79 against 0.86); 16 is slower than 8 on both.
-BACKWARD_RUN = {"cpu": 8, "cuda": 8}
+BACKWARD_RUN = 8
 
 
 def hashgrid_table_grad(grad_out: torch.Tensor, points: torch.Tensor, levels: torch.Tensor, table_size: int,
                         table_shape, run: int | None = None) -> torch.Tensor:
     """The table's gradient [S, F] (grad_out's dtype: float32 accumulates a float16 table's) from the
     gradient of an encoding [N, L F] at points [N, 3]: atomic scatter-add. A thread takes `run` consecutive
-    points (default BACKWARD_RUN of the device) and scatters once a cell they share; run 1 is one thread a
-    point."""
-    run = BACKWARD_RUN.get(grad_out.device.type, 1) if run is None else int(run)
+    points (default BACKWARD_RUN) and scatters once a cell they share; run 1 is one thread a point."""
+    run = BACKWARD_RUN if run is None else int(run)
     if run < 1:
         raise ValueError(f"hashgrid_table_grad: run must be >= 1, not {run}")
     grad = torch.zeros(tuple(table_shape), dtype=grad_out.dtype, device=grad_out.device)
