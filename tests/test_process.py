@@ -183,13 +183,13 @@ def test_without_colmap_one_line_says_how_to_install(tmp_path, fake, monkeypatch
 def test_fern_poses_and_a_short_training(tmp_path):
     """colmap on fern's 20 images_16 photos (252x189, exhaustive matching, OPENCV, 2 threads; 10-23 s): all 20
     register; after a similarity (Umeyama) the camera centres match poses_bounds.npy's to 0.9-1.2 % RMS of
-    the diagonal of their bounding box (10.76) in 27 of 28 runs and 2.3 % in one (asserted 3 %: COLMAP's
-    self-calibrated focal length of this forward-facing capture varies run to run, 193-216 px, and moves the
-    centres); the orientations relative to each other (every pair's R_i^T R_j) agree to 0.6-1.6 degrees
-    (asserted 3), and through the centres' rotation to 1.8-4.9 degrees (asserted 10: that rotation is poorly
-    determined by near-planar centres; poses_bounds.npy came from the full-size photos); 100 CPU steps of
-    the llff preset cut down as in
-    test_captures' fern run, in NDC on the imported depth_bounds, reach 17.6-17.7 dB on the 3 held-out views
+    the diagonal of their bounding box (10.76) in 28 runs (4 of them SIMPLE_RADIAL, 2 on one thread) and
+    2.3 % in a 29th (asserted 3 %: COLMAP's self-calibrated focal length of this forward-facing capture
+    varies run to run, 193-216 px, and moves the centres); the orientations relative to each other (every
+    pair's R_i^T R_j) agree to 0.6-1.6 degrees (asserted 3), and through the centres' rotation to 1.8-4.9
+    degrees (asserted 10: that rotation is poorly determined by near-planar centres; poses_bounds.npy came
+    from the full-size photos); 100 CPU steps of the llff preset cut down as in test_captures' fern run, in
+    NDC on the imported depth_bounds, reach 17.6-17.7 dB on the 3 held-out views
     (asserted 16; a linear box gets 19.8-19.9 this early; on fern's own poses NDC is ahead by 300 steps)."""
     if shutil.which("colmap") is None:
         pytest.skip("the colmap program is not installed (apt-get install colmap)")
