@@ -12,10 +12,11 @@
 #                                                                      test views: issue 19's median; seed 0 also renders
 #                                                                      8 views with the dense reference (~6)
 #   4     .gpu/peer .gpu/commit.txt                                    torch-ngp at 10/20/60/180 s beside it (~6)
-#   5     .gpu/commit.txt                                              what holds the ~33 dB ceiling: Instant-NGP's exp
-#                                                                      density, the training step as fine as the
-#                                                                      evaluation's, a 128-wide decoder, torch-ngp's random
-#                                                                      background; the step profile (~9)
+#   5     .gpu/commit.txt                                              what holds the ~33 dB ceiling: the training step as
+#                                                                      fine as the evaluation's, stratified (jittered)
+#                                                                      training samples, random background, and all three
+#                                                                      with the exp density (Instant-NGP's choices); the
+#                                                                      step profile (~9)
 #   6     .gpu/commit.txt                                              peak memory with 2^22-sample evaluation chunks; the
 #                                                                      float16 table (~3)
 # Calls 2-6 measure the tree of .gpu/commit.txt (the hash grid backward in runs of 8 on CUDA since b0d07ef).
@@ -39,8 +40,10 @@ case "$call" in
      done ;;
   4) bash benchmarks/peer_patch.sh .gpu/peer
      PARTS=peer BUDGETS=10,20,60,180 PART_S=400 bash benchmarks/gpu_encodings.sh ;;
-  5) PARTS=tune TUNE_VARIANTS="base: exp:field.density_activation=exp fine:render.train_step_divisions=1024 \
-       wide:field.hidden=128 rbg:train.random_background=true" TUNE_BUDGETS=20,60 TUNE_VIEWS=200 TUNE_PROFILE=20 \
+  5) PARTS=tune TUNE_VARIANTS="base: fine:render.train_step_divisions=1024 jit:render.train_jitter=true \
+       rbg:train.random_background=true \
+       ngp:render.train_step_divisions=1024;render.train_jitter=true;train.random_background=true;field.density_activation=exp" \
+       TUNE_BUDGETS=20,60 TUNE_VIEWS=200 TUNE_PROFILE=20 \
        PART_S=540 bash benchmarks/gpu_encodings.sh ;;
   6) PARTS=tune TUNE_VARIANTS="base: mem:render.chunk_samples=4194304 half:field.table_dtype=float16" \
        TUNE_BUDGETS=20 TUNE_VIEWS=200 TUNE_PROFILE=0 PART_S=260 bash benchmarks/gpu_encodings.sh ;;
