@@ -38,6 +38,9 @@ def test_lego_quality_is_the_hash_grid_on_a_longer_schedule():
     fast, quality = resolve_config("lego", extra=src), resolve_config("lego_quality", extra=src)
     assert quality.field == fast.field and quality.field.encoding == "multires"
     assert quality.train.steps > 2 * fast.train.steps
+    # the long schedule affords training samples as fine as the evaluation's; lego trains at half of that
+    assert quality.render.train_step_divisions == quality.render.step_divisions
+    assert fast.render.train_step_divisions < fast.render.step_divisions
 
 
 def test_lego_presets_encodings():
@@ -49,6 +52,10 @@ def test_lego_presets_encodings():
     assert lego == alias and lego.field.encoding == "multires"
     assert dense.field.encoding == "dense" and cpu.field.encoding == "dense"
     assert lego.render.mlp_dtype == dense.render.mlp_dtype and lego.train.cuda_graph and dense.train.cuda_graph
+    # the hash grid trains as Instant-NGP does (BENCHMARKS [E9]); lego_dense keeps its measured settings
+    assert lego.render.train_jitter and lego.train.random_background and lego.field.density_activation == "exp"
+    assert not dense.render.train_jitter and not dense.train.random_background
+    assert dense.field.density_activation == "softplus"
 
 
 def test_lego_needs_data():
