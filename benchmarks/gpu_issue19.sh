@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Issue 19's remaining GPU measurements as one 30-minute device session (BENCHMARKS.md, "Not measured yet"),
-# one device call per step, issued back to back (an idle machine goes back after 30 s). Before the session:
+# one device call per step, issued back to back (an idle machine goes back after 30 s), calls 1-3 first and
+# in order (call 3 carries the second half of the test views). Before the session:
 # `bash benchmarks/gpu_pack.sh` (makes .gpu/), a clean working tree, `git rev-parse --short HEAD > .gpu/commit.txt`
 # (the device gets the working tree without .git; bench.json reads the commit from it).
 #
@@ -29,6 +30,9 @@ set -uo pipefail
 call=${1:?call number 1-6}
 export OUT=${OUT:-/tmp/out}
 if [ -f .gpu/commit.txt ]; then GRIDNERF_COMMIT=$(cat .gpu/commit.txt); export GRIDNERF_COMMIT; fi
+if [ "$call" -ge 4 ] 2>/dev/null && [ "$(ls /tmp/lego_400/test 2>/dev/null | grep -c '^r_[0-9]*\.png$')" -lt 200 ]; then
+  echo "gpu_issue19.sh: call $call evaluates all 200 test views; run calls 1-3 first (call 3 carries lego_c)" >&2; exit 2
+fi
 case "$call" in
   1) bash benchmarks/gpu_session.sh stage1 ;;
   2) bash benchmarks/gpu_session.sh stage2 2>&1 | tail -3
