@@ -5,8 +5,8 @@
     # or first train the lego_cpu preset (downscale 4, 96^3 grid, ~5 min on 2 cores) into RUN:
     python benchmarks/docs_screenshots.py RUN --train-cpu path/to/lego_400
 
-The screenshots in docs/ came from that short CPU run (800 steps, train PSNR ~25 dB) with
---threshold 5; a full GPU run gives a cleaner surface.
+The screenshots in docs/ came from that short CPU run (800 steps, 29.0 dB on the 200 test views, 2026-12-25),
+the isosurface at inspect's automatic level; a full GPU run gives a cleaner surface.
 
 Both screenshots go through the command line (`gridnerf inspect ... --screenshot`), off-screen, so they
 show exactly what a user gets: the occupancy grid's voxels, and the isosurface (in the field's colours)

@@ -53,10 +53,11 @@ def copy_run(run: Path, dest: Path) -> Path:
 @pytest.mark.slow
 def test_demo_preset_trains_spheres_past_28_db_and_skipping_keeps_its_psnr(tmp_path):
     """Issue 2's end-to-end bar on the CPU: `gridnerf train --config demo` (the built-in `spheres` scene,
-    48 train / 8 held-out views at 64x64, 400 steps) scores >= 28 dB test PSNR (34.0 in `make demo`).
+    48 train / 8 held-out views at 64x64, 400 steps) scores >= 28 dB test PSNR (37.6 in `make demo`).
     Then issue 3's proof at the default occupancy threshold, over the test set: the accelerated and dense
-    renders >= 45 dB apart on average, and their mean PSNRs against ground truth within 0.1 dB (single
-    views differ by up to ~0.2 dB, the accelerated one better: it leaves out the faint fog of skipped cells)."""
+    renders >= 45 dB apart on average, and skipping costs at most 0.1 dB of mean PSNR against ground truth.
+    The accelerated render may score higher: it leaves out the faint fog of skipped cells (+0.28 dB at the
+    demo's 37.6 dB since its random background; within 0.1 dB either way at 34 dB before)."""
     rc, _, err = gridnerf("train", "--config", "demo", "--device", "cpu", "--no-progress", "--out", tmp_path / "demo",
                           "--set", "scene.test_resolution=64")  # the demo judges at 256: 16x the dense renders
     assert rc == 0, err
@@ -82,7 +83,7 @@ def test_demo_preset_trains_spheres_past_28_db_and_skipping_keeps_its_psnr(tmp_p
         fast_gt.append(float(psnr(fast, split.images[i])))
         dense_gt.append(float(psnr(dense, split.images[i])))
     assert np.mean(between) >= 45.0, between
-    assert abs(np.mean(fast_gt) - np.mean(dense_gt)) <= 0.1, (fast_gt, dense_gt)
+    assert np.mean(fast_gt) >= np.mean(dense_gt) - 0.1, (fast_gt, dense_gt)
 
 
 def test_train_writes_a_complete_run(tiny_run):

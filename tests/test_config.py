@@ -56,6 +56,9 @@ def test_lego_presets_encodings():
     assert lego.render.train_jitter and lego.train.random_background and lego.field.density_activation == "exp"
     assert not dense.render.train_jitter and not dense.train.random_background
     assert dense.field.density_activation == "softplus"
+    # lego_cpu trains as lego does (BENCHMARKS "CPU presets": 29.0 dB against 22.2 without)
+    assert cpu.render.train_jitter and cpu.train.random_background and cpu.field.density_activation == "exp"
+    assert resolve_config("demo").train.random_background
 
 
 def test_lego_needs_data():
