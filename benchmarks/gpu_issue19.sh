@@ -13,11 +13,12 @@
 #                                                                      test views: issue 19's median; seed 0 also renders
 #                                                                      8 views with the dense reference (~6)
 #   4     .gpu/peer .gpu/commit.txt                                    torch-ngp at 10/20/60/180 s beside it (~6)
-#   5     .gpu/commit.txt                                              what holds the ~33 dB ceiling: the training step as
-#                                                                      fine as the evaluation's, stratified (jittered)
-#                                                                      training samples, random background, and all three
-#                                                                      with the exp density (Instant-NGP's choices); the
-#                                                                      step profile (~9)
+#   5     .gpu/commit.txt                                              what is left of the ceiling past `lego`'s jitter,
+#                                                                      random background and exp: the training step as fine
+#                                                                      as the evaluation's, a 128-wide decoder, a lower
+#                                                                      learning-rate floor; the step profile (~8). The
+#                                                                      sweep of 0e56a48 that found the three is [E9]:
+#                                                                      base: fine: jit: rbg: ngp: (all with exp)
 #   6     .gpu/commit.txt                                              peak memory with 2^22-sample evaluation chunks; the
 #                                                                      float16 table (~3)
 # Calls 2-6 measure the tree of .gpu/commit.txt (the hash grid backward in runs of 8 on CUDA since b0d07ef).
@@ -44,9 +45,8 @@ case "$call" in
      done ;;
   4) bash benchmarks/peer_patch.sh .gpu/peer
      PARTS=peer BUDGETS=10,20,60,180 PART_S=400 bash benchmarks/gpu_encodings.sh ;;
-  5) PARTS=tune TUNE_VARIANTS="base: fine:render.train_step_divisions=1024 jit:render.train_jitter=true \
-       rbg:train.random_background=true \
-       ngp:render.train_step_divisions=1024;render.train_jitter=true;train.random_background=true;field.density_activation=exp" \
+  5) PARTS=tune TUNE_VARIANTS="base: fine:render.train_step_divisions=1024 wide:field.hidden=128 \
+       decay:train.lr_decay=0.03" \
        TUNE_BUDGETS=20,60 TUNE_VIEWS=200 TUNE_PROFILE=20 \
        PART_S=540 bash benchmarks/gpu_encodings.sh ;;
   6) PARTS=tune TUNE_VARIANTS="base: mem:render.chunk_samples=4194304 half:field.table_dtype=float16" \
