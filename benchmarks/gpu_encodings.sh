@@ -102,7 +102,8 @@ import json, sys
 b = json.load(open(sys.argv[1]))
 for p in b["time_to_psnr"]["skipping"]:
     print(f"  {p['budget']:>5}s  {p['psnr']:.2f} dB  steps {p['steps']}  {p['samples_per_second'] / 1e6:.0f} M samples/s"
-          f"  peak {(p.get('peak_gpu_bytes') or 0) / 2**30:.2f} GiB")
+          f"  peak {(p.get('peak_gpu_bytes') or 0) / 2**30:.2f} GiB (training {(p.get('peak_train_gpu_bytes') or 0) / 2**30:.2f},"
+          f" evaluation {(p.get('peak_eval_gpu_bytes') or 0) / 2**30:.2f})")
 a = b["accelerated"]
 print(f"  render {a['ms_per_view']:.2f} ms/view, {a['samples_per_ray']:.1f} samples/ray, {a['psnr']:.2f} dB ({a['views']} views)")
 PY

@@ -137,6 +137,37 @@ def write_comparisons(trainer, out: Path, views: int = 2, split_name: str = "tes
     return paths
 
 
+class PhasePeaks:
+    """CUDA peak memory (torch.cuda.max_memory_allocated) by phase, from the clock's start: training (every
+    segment so far) and each evaluation apart, so a report can say which one sets the peak. Torch's peak is
+    reset at the start (the compile warm-up's second trainer is not counted) and after every reading. On a
+    CPU every figure is None."""
+
+    def __init__(self, device: torch.device):
+        self.cuda, self.device = device.type == "cuda", device
+        self.train = self.overall = 0
+        if self.cuda:
+            torch.cuda.reset_peak_memory_stats(device)
+
+    def _take(self) -> int:
+        peak = int(torch.cuda.max_memory_allocated(self.device))
+        torch.cuda.reset_peak_memory_stats(self.device)
+        self.overall = max(self.overall, peak)
+        return peak
+
+    def end_training(self) -> None:
+        if self.cuda:
+            self.train = max(self.train, self._take())
+
+    def end_evaluation(self) -> dict:
+        """-> {peak_gpu_bytes (all so far), peak_train_gpu_bytes (training so far), peak_eval_gpu_bytes (this
+        evaluation)}."""
+        if not self.cuda:
+            return {"peak_gpu_bytes": None, "peak_train_gpu_bytes": None, "peak_eval_gpu_bytes": None}
+        evaluation = self._take()
+        return {"peak_gpu_bytes": self.overall, "peak_train_gpu_bytes": self.train, "peak_eval_gpu_bytes": evaluation}
+
+
 def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress=None, with_ssim: bool = False,
                  on_step=None) -> dict:
     """Train one run and evaluate test PSNR (with_ssim: and SSIM) when its training clock reaches each budget
@@ -155,6 +186,7 @@ def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress
     del warm
     _sync(trainer.device)
     compile_seconds = time.perf_counter() - t0
+    peaks = PhasePeaks(trainer.device)
     points = []
     samples, rays = SampleCounter(trainer), [0]
 
@@ -177,14 +209,14 @@ def time_to_psnr(cfg, scene, budgets: list[float], eval_views: int = 0, progress
             continue
         seconds = max(trainer.train_seconds, 1e-9)
         train_samples = samples.read()  # a host read, outside the training clock
+        peaks.end_training()
         result = trainer.evaluate("test", max_views=eval_views, with_ssim=with_ssim)
         points.append({"budget": budget, "seconds": trainer.train_seconds, "steps": trainer.global_step,
                        "psnr": result.psnr, **({"ssim": result.ssim} if with_ssim else {}),
                        "steps_per_second": trainer.global_step / seconds,
                        "samples_per_second": train_samples / seconds, "rays_per_second": rays[0] / seconds,
                        "samples_per_ray_eval": result.samples_per_ray,
-                       "peak_gpu_bytes": (torch.cuda.max_memory_allocated(trainer.device)
-                                          if trainer.device.type == "cuda" else None),
+                       **peaks.end_evaluation(),
                        "step_graph": trainer.step_graph.summary() if trainer.step_graph else None})
         if progress:
             progress(points[-1])

@@ -94,6 +94,7 @@ def test_budgets_past_the_schedule_repeat_the_last_point_without_evaluating_agai
     res = time_to_psnr(cfg, scene, [30.0, 60.0, 90.0], eval_views=1)
     first, *rest = res["points"]
     assert first["steps"] == 6 and first["seconds"] < 30
+    assert first["peak_gpu_bytes"] is first["peak_train_gpu_bytes"] is first["peak_eval_gpu_bytes"] is None  # CPU
     assert [p["budget"] for p in rest] == [60.0, 90.0]
     assert all(p == {**first, "budget": p["budget"]} for p in rest)
     assert len(calls) == 1 + 1  # the warm-up's one view, then the first point only
@@ -120,3 +121,43 @@ def test_a_bench_cut_during_training_keeps_the_points_it_reached(tmp_path, monke
     curve = json.loads((out / "bench.json").read_text())["time_to_psnr"]["skipping"]
     assert [p["budget"] for p in curve] == [0.3] and curve[0]["psnr"] > 5 and curve[0]["steps"] > 0
     assert not any(p.name.startswith(".") or p.suffix == ".tmp" for p in out.iterdir())
+
+
+def test_phase_peaks_tell_training_from_evaluation(monkeypatch):
+    """PhasePeaks on CUDA (a fake allocator here): torch's peak is reset at the clock's start, so the compile
+    warm-up's allocations do not count; training's peak is the largest over its segments, each evaluation's
+    its own, peak_gpu_bytes the largest of all so far. On a CPU every figure is None."""
+    from gridnerf import bench
+
+    class Allocator:
+        def __init__(self):
+            self.current, self.peak, self.resets = 0, 0, 0
+
+        def use(self, nbytes):  # allocate, then free back to the resident amount
+            self.peak = max(self.peak, self.current + nbytes)
+
+        def max_memory_allocated(self, device):
+            return self.peak
+
+        def reset_peak_memory_stats(self, device):
+            self.peak, self.resets = self.current, self.resets + 1
+
+    fake = Allocator()
+    fake.current, fake.peak = 100, 9000  # the warm-up trainer's peak, before the clock
+    monkeypatch.setattr(bench.torch.cuda, "max_memory_allocated", fake.max_memory_allocated)
+    monkeypatch.setattr(bench.torch.cuda, "reset_peak_memory_stats", fake.reset_peak_memory_stats)
+    peaks = bench.PhasePeaks(torch.device("cuda"))
+    assert fake.resets == 1
+    fake.use(400)  # training to the first budget
+    peaks.end_training()
+    fake.use(2000)  # its evaluation
+    first = peaks.end_evaluation()
+    assert first == {"peak_gpu_bytes": 2100, "peak_train_gpu_bytes": 500, "peak_eval_gpu_bytes": 2100}
+    fake.use(700)  # training on
+    peaks.end_training()
+    fake.use(300)
+    second = peaks.end_evaluation()
+    assert second == {"peak_gpu_bytes": 2100, "peak_train_gpu_bytes": 800, "peak_eval_gpu_bytes": 400}
+    cpu = bench.PhasePeaks(torch.device("cpu"))
+    cpu.end_training()
+    assert set(cpu.end_evaluation().values()) == {None}
