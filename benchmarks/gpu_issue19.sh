@@ -21,17 +21,20 @@
 #                                                                      base: fine: jit: rbg: ngp: (all with exp)
 #   6     .gpu/commit.txt                                              peak memory with 2^22-sample evaluation chunks; the
 #                                                                      float16 table (~3)
-# Calls 2-6 measure the tree of .gpu/commit.txt (the hash grid backward in runs of 8 on CUDA since b0d07ef).
+#   7     .gpu/commit.txt                                              `lego_quality` at 10/20/60/180 s (its finer training
+#                                                                      step is not measured there yet; ~5)
+# torch-ngp (call 4) was measured on 2026-12-25 ([E10]); calls 3, 7, 5, 6 are the order of need after 1 and 2.
+# Calls 2-7 measure the tree of .gpu/commit.txt (the hash grid backward in runs of 8 on CUDA since b0d07ef).
 # The calls of 2026-12-25 (stage1 and install, the hashgrid part, the proof command for both encodings,
 # lego_quality, the warm-up sweep) are BENCHMARKS.md "Encodings" [E6]-[E8].
 #
 #   bash benchmarks/gpu_issue19.sh N     (on the device, in the repository root; results under $OUT)
 # Name kind nvidia-h100-x1 to compare with the H100 rows of BENCHMARKS.md.
 set -uo pipefail
-call=${1:?call number 1-6}
+call=${1:?call number 1-7}
 export OUT=${OUT:-/tmp/out}
 if [ -f .gpu/commit.txt ]; then GRIDNERF_COMMIT=$(cat .gpu/commit.txt); export GRIDNERF_COMMIT; fi
-if [ "$call" -ge 4 ] 2>/dev/null && [ "$(ls /tmp/lego_400/test 2>/dev/null | grep -c '^r_[0-9]*\.png$')" -lt 200 ]; then
+if [ "$call" -ge 4 ] 2>/dev/null && [ "$call" -le 7 ] && [ "$(ls /tmp/lego_400/test 2>/dev/null | grep -c '^r_[0-9]*\.png$')" -lt 200 ]; then
   echo "gpu_issue19.sh: call $call evaluates all 200 test views; run calls 1-3 first (call 3 carries lego_c)" >&2; exit 2
 fi
 case "$call" in
@@ -51,5 +54,6 @@ case "$call" in
        PART_S=540 bash benchmarks/gpu_encodings.sh ;;
   6) PARTS=tune TUNE_VARIANTS="base: mem:render.chunk_samples=4194304 half:field.table_dtype=float16" \
        TUNE_BUDGETS=20 TUNE_VIEWS=200 TUNE_PROFILE=0 PART_S=260 bash benchmarks/gpu_encodings.sh ;;
-  *) echo "gpu_issue19.sh: call 1-6, not $call" >&2; exit 2 ;;
+  7) PARTS=quality BUDGETS=10,20,60,180 REPEATS=1 PART_S=420 bash benchmarks/gpu_encodings.sh ;;
+  *) echo "gpu_issue19.sh: call 1-7, not $call" >&2; exit 2 ;;
 esac
